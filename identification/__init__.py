@@ -1,0 +1,1 @@
+"""Identification, controller tuning and the ``robotau`` command line, built on ``robotau_jax``."""

@@ -1,0 +1,86 @@
+"""The ``robotau`` command line.
+
+Each subcommand lives in ``identification/commands/<topic>.py`` and exposes
+``register(subparsers, parent)``; this file only assembles them and turns errors into
+one clear line (and, with ``--json``, one JSON object ``{"error": …}``) instead of a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+# topic modules, in the order their subcommands appear in ``robotau --help``
+COMMAND_MODULES = (
+    "kinematics",   # fk, ik, workspace, trajectory
+    "dynamics",     # simulate, poles, figure22
+    "control",      # place, tune, track
+    "identify",     # record, identify, validate
+    "emps",         # emps
+    "sweep",        # sweep, bench
+    "demo",         # demo
+)
+
+
+class CLIError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+def emit(args, obj: dict, text: str | None = None) -> None:
+    """Print the result: exactly one JSON object with ``--json``, else readable text."""
+    if getattr(args, "json", False):
+        print(json.dumps(obj, default=_jsonable))
+    else:
+        print(text if text is not None else json.dumps(obj, indent=2, default=_jsonable))
+
+
+def _jsonable(o):
+    import numpy as np
+
+    if isinstance(o, (np.generic,)):
+        return o.item()
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parent = argparse.ArgumentParser(add_help=False)
+    parent.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    parser = argparse.ArgumentParser(
+        prog="robotau",
+        description="Differentiable simulation and identification of the ROBOTAU cylindrical arm.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMAND_MODULES:
+        try:
+            mod = importlib.import_module(f"identification.commands.{name}")
+        except ModuleNotFoundError as e:
+            if e.name == f"identification.commands.{name}":
+                continue  # topic not built yet
+            raise
+        mod.register(sub, parent)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except (CLIError, ValueError, FileNotFoundError, RuntimeError) as e:
+        msg = str(e) or e.__class__.__name__
+        if getattr(args, "json", False):
+            print(json.dumps({"error": msg}))
+        print(f"robotau {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"robotau {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
