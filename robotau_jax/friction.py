@@ -40,3 +40,14 @@ def coulomb_asym(Fc_pos, Fc_neg, v, v_eps=V_EPS):
     s = jnp.tanh(v / v_eps)
     a = jnp.abs(s)
     return 0.5 * (1 + s) * a * Fc_pos - 0.5 * (1 - s) * a * Fc_neg
+
+
+def viscous_asym(c_pos, c_neg, v, v_eps=V_EPS):
+    """Direction-dependent viscous friction: ``c_pos·v`` for v > 0, ``c_neg·v`` for v < 0.
+
+    The coefficient is blended with ``tanh(v/v_eps)`` rather than switched, so the force
+    stays smooth; as the blend only matters where |v| < 3·v_eps, where ``c·v`` is tiny
+    anyway, this differs from the switched law by less than ``max(c)·3·v_eps``.
+    """
+    s = jnp.tanh(v / v_eps)
+    return (0.5 * (1 + s) * c_pos + 0.5 * (1 - s) * c_neg) * v
