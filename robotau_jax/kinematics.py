@@ -51,7 +51,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 D_THESIS = 0.135  # [m], Apêndice C; the same as ``preset().D``
 
 __all__ = [
-    "D_THESIS", "Workspace", "fk", "fk_transform", "ik", "jacobian", "plot_workspace",
+    "D_THESIS", "Workspace", "fk", "fk_transform", "ik", "jacobian", "joint_rates", "plot_workspace",
     "reachable", "within_limits", "workspace_grid", "wrap_angle",
 ]
 
@@ -85,6 +85,29 @@ def fk(q: Float[ArrayLike, "3"], D: float = D_THESIS) -> Float[Array, "3"]:
 def jacobian(q: Float[ArrayLike, "3"], D: float = D_THESIS) -> Float[Array, "3 3"]:
     r"""``J[i, j] = ∂pᵢ/∂qⱼ`` of :func:`fk`, by forward-mode autodiff; ``det J = −r``."""
     return jax.jacfwd(fk)(jnp.asarray(q, dtype=float), D)
+
+
+def joint_rates(q: Float[ArrayLike, "3"], pd: Float[ArrayLike, "3"], pdd: Float[ArrayLike, "3"],
+                D: float = D_THESIS) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
+    r"""Joint velocity and acceleration ``(q̇, q̈)`` that give the Cartesian ``(ṗ, p̈)`` at ``q``.
+
+    With ``e_r = (cθ, sθ)`` and ``e_θ = (−sθ, cθ)``, eq. 8 differentiates to
+    ``ṗ_xy = (ṙ − D·θ̇)·e_r + r·θ̇·e_θ`` and
+    ``p̈_xy = (r̈ − D·θ̈ − r·θ̇²)·e_r + (r·θ̈ + 2ṙ·θ̇ − D·θ̇²)·e_θ``, hence
+
+        θ̇ = (ṗ·e_θ)/r,                 ṙ = ṗ·e_r + D·θ̇,                    ż = ṗz
+        θ̈ = (p̈·e_θ − 2ṙθ̇ + Dθ̇²)/r,    r̈ = p̈·e_r + D·θ̈ + r·θ̇²,            z̈ = p̈z
+
+    i.e. ``q̇ = J⁻¹ṗ`` and ``q̈ = J⁻¹(p̈ − J̇q̇)`` in closed form (singular at r = 0).
+    """
+    q, pd, pdd = (jnp.asarray(a, dtype=float) for a in (q, pd, pdd))
+    theta, r = q[0], q[1]
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    thd = (-s * pd[0] + c * pd[1]) / r
+    rd = c * pd[0] + s * pd[1] + D * thd
+    thdd = (-s * pdd[0] + c * pdd[1] - 2.0 * rd * thd + D * thd**2) / r
+    rdd = c * pdd[0] + s * pdd[1] + D * thdd + r * thd**2
+    return jnp.stack([thd, rd, pd[2]]), jnp.stack([thdd, rdd, pdd[2]])
 
 
 def wrap_angle(theta: Float[ArrayLike, "..."], ref: float = 0.0) -> Float[Array, "..."]:

@@ -145,6 +145,7 @@ def simulate(
     dt0: float | None = 1e-4,
     max_steps: int = DEFAULT_MAX_STEPS,
     adjoint: diffrax.AbstractAdjoint | None = None,
+    adaptive: bool = True,
     throw: bool = True,
 ) -> Trajectory:
     r"""Integrate ``dy/dt = model(params, y, u(t))`` from ``ts[0]`` and sample at ``ts``.
@@ -154,6 +155,10 @@ def simulate(
     ``adjoint``: ``None`` picks diffrax's ``RecursiveCheckpointAdjoint`` (reverse mode with
     bounded memory, for ``jax.grad``/optax); pass ``diffrax.ForwardMode()`` to differentiate
     with ``jax.jacfwd`` or optimistix's least-squares solvers.
+
+    ``adaptive=False`` takes fixed steps of ``dt0``: the discrete solution is then a smooth
+    function of the parameters, which is what finite-difference gradient checks need (an
+    adaptive controller changes its step sequence under a perturbation).
     """
     if (input is None) == (controller is None):
         raise ValueError("simulate: give exactly one of input= (open loop) or controller= (closed loop)")
@@ -185,7 +190,9 @@ def simulate(
         jumps = input.jump_times()
 
     pid = diffrax.PIDController(rtol=rtol, atol=atol)
-    if jumps is not None:
+    if not adaptive:
+        stepsize = diffrax.ConstantStepSize()
+    elif jumps is not None:
         jumps = jnp.asarray(jumps)
         stepsize = diffrax.ClipStepSizeController(pid, jump_ts=jumps)
     else:

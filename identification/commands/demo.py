@@ -1,0 +1,81 @@
+"""``robotau demo``: run every showcase step and write its files into one folder.
+
+A step is ``Step(name, run)`` with ``run(outdir, ctx) -> dict`` (a JSON-able summary). Steps
+run in the order of :data:`STEPS` and share ``ctx``, a dict that starts with
+``{"params": Params}``; a step may leave things there for the steps after it (the
+kinematics steps leave their ``Samples`` under ``ctx["references"][name]``). To add a step,
+append to ``STEPS``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+from identification.cli import CLIError, emit
+
+
+class Step(NamedTuple):
+    name: str
+    run: Callable[[Path, dict], dict]
+
+
+def _workspace(outdir: Path, ctx: dict) -> dict:
+    from robotau_jax.kinematics import plot_workspace, workspace_grid
+
+    ws = workspace_grid(ctx["params"])
+    plot_workspace(ws, outdir / "workspace.png")
+    return {"files": ["workspace.png"], "points": int(ws.p.shape[0])}
+
+
+def _reference(kind: str) -> Callable[[Path, dict], dict]:
+    def run(outdir: Path, ctx: dict) -> dict:
+        from identification.commands.kinematics import build_trajectory, sample_times, summarize
+        from robotau_jax.trajectory import THESIS_DURATION, plot_trajectory, write_csv
+
+        p = ctx["params"]
+        traj = build_trajectory(kind, None, None, THESIS_DURATION, float(p.D),
+                                theta_ref=0.5 * (float(p.theta_min) + float(p.theta_max)))
+        samples = traj.sample(sample_times(THESIS_DURATION, 0.01))
+        write_csv(samples, outdir / f"{kind}.csv")
+        plot_trajectory(samples, outdir / f"{kind}.png",
+                        title=f"ROBOTAU {kind} (Apêndice {'E' if kind == 'line' else 'F'})")
+        ctx.setdefault("references", {})[kind] = samples
+        return {"files": [f"{kind}.csv", f"{kind}.png"], **summarize(samples, p)}
+
+    return run
+
+
+STEPS: list[Step] = [
+    Step("workspace", _workspace),
+    Step("line", _reference("line")),
+    Step("arc", _reference("arc")),
+]
+
+
+def _demo(args) -> int:
+    from robotau_jax import preset
+
+    outdir = Path(args.out)
+    if outdir.exists() and not outdir.is_dir():
+        raise CLIError(f"--out {outdir} exists and is not a directory")
+    outdir.mkdir(parents=True, exist_ok=True)
+    ctx: dict = {"params": preset()}
+    results = {}
+    for step in STEPS:
+        results[step.name] = step.run(outdir, ctx)
+    lines = [f"robotau demo: wrote into {outdir}/"]
+    for name, res in results.items():
+        lines.append(f"  {name:<10} {', '.join(res.get('files', []))}")
+    emit(args, {"out": str(outdir), "steps": results}, "\n".join(lines))
+    return 0
+
+
+def register(subparsers, parent) -> None:
+    sp = subparsers.add_parser(
+        "demo", parents=[parent], help="run the showcase steps and write their files",
+        description="Write the workspace figure and the thesis's line and arc references "
+                    "(CSV + figure) into one folder, and print a summary.")
+    sp.add_argument("--out", default="robotau_demo", metavar="DIR",
+                    help="output folder (default ./robotau_demo)")
+    sp.set_defaults(func=_demo)
