@@ -11,15 +11,16 @@ Friction, per model (``v_eps`` smooths every sign, see :mod:`robotau_jax.frictio
 
 ``rigid``       Fv·q̇ + Fc·sign(q̇)                                   (the published model)
 ``asym``        Fv±·q̇ + Fc±·sign(q̇), each coefficient by direction
-``compliant``   ``asym`` plus a second mass behind a spring-damper: the encoder sits on the
+``two_mass``    ``asym`` plus a second mass behind a spring-damper: the encoder sits on the
                 motor side (mass α·M), the rest of the mass (1−α)·M hangs behind a
                 compliance of natural frequency ``f_res`` and damping ratio ``zeta``.
                 Friction acts on the motor side (ball screw and motor bearings).
-
-``lag``         (optional on any model) a first-order lag of time constant ``tau_e``
-                between the command and the force: the armature current of
-                :func:`robotau_jax.motor.current_rate` with the back-EMF closed out by the
-                amplifier's current loop.
+``compliant``   the limit α → 0 of ``two_mass``, which is where the EMPS data drives it:
+                the encoder side carries no inertia and reaches the load through a
+                spring ``k`` in parallel with a damper ``c = k·tau_c`` (Kelvin–Voigt), so
+                the encoder reads q = q_load + δ with ``c·δ̇ + k·δ = gτ·ν``, and the load
+                obeys the ``asym`` equation. Unlike ``two_mass`` near α → 0 it is not
+                stiff: its only new time constant is tau_c.
 
 The position loop, exactly as the benchmark describes it (dt ≈ 1 ms):
 
@@ -47,7 +48,7 @@ import jax
 import jax.numpy as jnp
 
 from . import friction
-from .motor import current_rate, saturate
+from .motor import saturate
 
 # Smoothing of every sign(q̇): well below the axis speeds (rms 0.09 m/s, max 0.125 m/s) so
 # that friction equals its sign law to 0.5 % once |q̇| > 0.3 mm/s; large enough that the
@@ -57,9 +58,9 @@ V_EPS = 1e-4
 MODELS = {
     "rigid": ("M", "Fv", "Fc", "offset"),
     "asym": ("M", "Fv_pos", "Fv_neg", "Fc_pos", "Fc_neg", "offset"),
-    "compliant": ("M", "Fv_pos", "Fv_neg", "Fc_pos", "Fc_neg", "offset", "alpha", "f_res", "zeta"),
+    "two_mass": ("M", "Fv_pos", "Fv_neg", "Fc_pos", "Fc_neg", "offset", "alpha", "f_res", "zeta"),
+    "compliant": ("M", "Fv_pos", "Fv_neg", "Fc_pos", "Fc_neg", "offset", "k", "tau_c"),
 }
-LAG = ("tau_e",)
 
 # Parameters that are signed (linear in the optimiser) or fractions (logit); all others
 # are positive and optimised in log space.
@@ -84,7 +85,6 @@ class Axis:
     """Structure of the axis model (static: it selects code, not numbers)."""
 
     model: str = "rigid"
-    lag: bool = False
     n_sub: int = 10
     v_eps: float = V_EPS
 
@@ -94,11 +94,8 @@ class Axis:
 
     @property
     def names(self) -> tuple[str, ...]:
-        return MODELS[self.model] + (LAG if self.lag else ())
+        return MODELS[self.model]
 
-    @property
-    def n_mech(self) -> int:
-        return 4 if self.model == "compliant" else 2
 
 
 def _friction(p, v, model, v_eps):
@@ -120,18 +117,18 @@ def _spring(p):
 def derivatives(p, x, u, axis: Axis, gtau):
     """Time derivative of the axis state ``x`` under the held command ``u`` [V].
 
-    State: ``(q, q̇)`` (rigid) or ``(q1, q̇1, q2, q̇2)`` (compliant), then the force
-    ``f`` [N] when ``axis.lag``. Returns ``(ẋ, q̈_motor)``.
+    State: ``(q, q̇)`` (rigid, asym), ``(q1, q̇1, q2, q̇2)`` (two_mass) or
+    ``(q_load + δ, q̇_load, δ)`` (compliant), the encoder position first. Returns
+    ``(ẋ, q̇_encoder, q̈_encoder)``.
     """
-    if axis.lag:
-        # current loop: the force follows gτ·u with time constant tau_e (La/Ra of
-        # current_rate with Ra = 1, La = tau_e and the back-EMF removed by the amplifier)
-        f = x[-1]
-        df = current_rate(f, gtau * u, 0.0, 0.0, 1.0, p["tau_e"])
-    else:
-        f = gtau * u
+    f = gtau * u
     fr = _friction(p, x[1], axis.model, axis.v_eps) + p["offset"]
     if axis.model == "compliant":
+        a_load = (f - fr) / p["M"]
+        d_rate = (f - p["k"] * x[2]) / (p["k"] * p["tau_c"])
+        # between samples f is held, so δ̈ = −δ̇/tau_c
+        return jnp.stack([x[1] + d_rate, a_load, d_rate]), x[1] + d_rate, a_load - d_rate / p["tau_c"]
+    if axis.model == "two_mass":
         m1, m2, k, c = _spring(p)
         fs = k * (x[0] - x[2]) + c * (x[1] - x[3])
         a1 = (f - fr - fs) / m1
@@ -139,9 +136,7 @@ def derivatives(p, x, u, axis: Axis, gtau):
     else:
         a1 = (f - fr) / p["M"]
         dx = [x[1], a1]
-    if axis.lag:
-        dx.append(df)
-    return jnp.stack(dx), a1
+    return jnp.stack(dx), x[1], a1
 
 
 def _rk4(p, x, u, axis, gtau, h):
@@ -156,13 +151,13 @@ def _rk4(p, x, u, axis, gtau, h):
     return jax.lax.scan(body, x, None, length=axis.n_sub)[0]
 
 
-def initial_state(p, axis: Axis, q0, v0, u0, gtau):
-    """Axis state at rest relative to the measured start ``(q0, v0)`` under command ``u0``."""
+def initial_state(axis: Axis, q0, v0):
+    """Axis state moving rigidly at the measured start ``(q0, v0)`` (spring relaxed)."""
     x = [q0, v0]
-    if axis.model == "compliant":
+    if axis.model == "two_mass":
         x += [q0, v0]
-    if axis.lag:
-        x.append(gtau * u0)
+    elif axis.model == "compliant":
+        x += [0.0]
     return jnp.stack([jnp.asarray(xi, dtype=jnp.float64) for xi in x])
 
 
@@ -183,10 +178,11 @@ def simulate(p: dict, qg, pulses, loop: Loop, axis: Axis, q0, v0=0.0, u0=0.0):
     pulses = jnp.zeros_like(qg) if pulses is None else jnp.asarray(pulses, dtype=jnp.float64)
     dt, gtau = loop.dt, loop.gtau
     h = dt / axis.n_sub
-    x0 = initial_state(p, axis, q0, v0, u0, gtau)
+    x0 = initial_state(axis, q0, v0)
     q0 = jnp.asarray(q0, dtype=jnp.float64)
+    # past encoder samples consistent with a steady start, so that v(0) = v0
     qm_prev0 = q0 - v0 * dt
-    qf_prev0 = q0 - v0 * dt
+    qf_prev0 = q0 - 1.5 * v0 * dt
 
     def step(carry, inp):
         x, qm_prev, qf_prev, u_queued = carry
@@ -197,9 +193,9 @@ def simulate(p: dict, qg, pulses, loop: Loop, axis: Axis, q0, v0=0.0, u0=0.0):
         nu = loop.kv * (loop.kp * (qg_k - qm) - vel)
         vir = saturate(nu, loop.umax) + pulse_k
         u = u_queued if loop.delay else vir
-        _, acc = derivatives(p, x, u, axis, gtau)
+        _, v_enc, acc = derivatives(p, x, u, axis, gtau)
         x_next = _rk4(p, x, u, axis, gtau, h)
-        return (x_next, qm, qf, vir), (qm, x[1], acc, vir)
+        return (x_next, qm, qf, vir), (qm, v_enc, acc, vir)
 
     carry0 = (x0, qm_prev0, qf_prev0, jnp.asarray(u0, dtype=jnp.float64))
     _, (q, v, a, vir) = jax.lax.scan(step, carry0, (qg, pulses))
