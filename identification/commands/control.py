@@ -1,0 +1,243 @@
+"""``robotau place | tune | track``: the thesis's pole placement, gradient-descent tuning of
+PID / state feedback / CTC through the simulation, and tracking of the thesis's trajectories."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(subparsers, parent) -> None:
+    sp = subparsers.add_parser(
+        "place", parents=[parent],
+        help="pole placement on the thesis's reduced vertical model (eqs. 93-98)")
+    sp.add_argument("--joint", default="vertical", choices=["vertical"],
+                    help="only the vertical link has a reduced model in the thesis")
+    sp.add_argument("--poles", type=float, nargs="+", default=[-3.1, -6.0, -31.0])
+    sp.add_argument("--preset", default="thesis_appendix_g",
+                    help="parameter preset (default: the Apêndice G numbers the thesis used)")
+    sp.add_argument("--plot-dir", default=None,
+                    help="write Figuras 24 and 26 (closed-loop step, without and with K2 = 100)")
+    sp.set_defaults(func=cmd_place)
+
+    st = subparsers.add_parser(
+        "tune", parents=[parent],
+        help="tune a controller by gradient descent (optax) through the diffrax simulation")
+    st.add_argument("--joint", default="vertical", choices=["vertical", "horizontal", "base", "all"])
+    st.add_argument("--controller", default="pid", choices=["pid", "state", "ctc"])
+    st.add_argument("--model", default="lagrange", choices=["lagrange", "thesis"])
+    st.add_argument("--preset", default="thesis_tables")
+    st.add_argument("--robust", type=int, default=0, metavar="N",
+                    help="tune over N plants drawn with ±--spread on every stiffness, damping, inertia")
+    st.add_argument("--spread", type=float, default=0.3)
+    st.add_argument("--steps", type=int, default=40, help="Adam iterations")
+    st.add_argument("--lr", type=float, default=0.05, help="Adam learning rate (log-gains)")
+    st.add_argument("--loss", default="ise", choices=["ise", "itae"])
+    st.add_argument("--step", type=float, nargs=3, default=None, metavar=("DTHETA", "DR", "DZ"),
+                    help="step sizes [rad, m, m] (default 0.02 rad, 1 mm, 1 mm)")
+    st.add_argument("--seed", type=int, default=0)
+    st.add_argument("--out", default=None, help="write the result JSON (gains included) here")
+    st.set_defaults(func=cmd_tune)
+
+    tr = subparsers.add_parser(
+        "track", parents=[parent],
+        help="track the thesis's line (Apêndice E) or arc (Apêndice F) with a controller, lagrange model")
+    tr.add_argument("--path", default="line", choices=["line", "arc"])
+    tr.add_argument("--controller", default="pid", choices=["pid", "state", "ctc"])
+    tr.add_argument("--gains", default=None,
+                    help="JSON from `robotau tune --out` (its 'gains'); default: the classical design")
+    tr.add_argument("--plot", default=None, help="write a PNG of joint and Cartesian tracking")
+    tr.set_defaults(func=cmd_track)
+
+
+# ---------------------------------------------------------------------------------------------
+def cmd_place(args):
+    import numpy as np
+
+    from identification.cli import emit, CLIError
+    from robotau_jax.controllers import thesis_state_gains
+    from robotau_jax.params import preset
+
+    if len(args.poles) != 3:
+        raise CLIError("--poles: the reduced model has 3 states; give exactly 3 poles")
+    p = preset(args.preset)
+    try:
+        K, cl = thesis_state_gains(p, args.poles)
+    except ValueError as e:
+        raise CLIError(f"pole placement failed: {e}") from None
+    cl = cl[np.lexsort((cl.imag, cl.real))]
+    out = {"K": K.tolist(), "closed_loop_poles": [[float(z.real), float(z.imag)] for z in cl],
+           "rows": ["Uv", "g"], "columns": ["theta1v", "dtheta1v", "theta2v"], "preset": args.preset}
+    if args.plot_dir:
+        out["figures"] = thesis_figures(p, K, Path(args.plot_dir))
+        ag = appendix_g_step(p, K)
+        ag.pop("_arrays")
+        out["z_at_2s"] = ag
+    emit(args, out)
+    return 0
+
+
+def appendix_g_step(p, K):
+    """Apêndice G's lsim: u = [0; 0; 1] (the unit reference enters the g column of B), output
+    θ2v, plotted as z = rp4v·θ2v; sysc1 = ss(A − BK, B), sysc2 = ss(A − BK, 100·B)."""
+    import numpy as np
+    import scipy.signal
+
+    from robotau_jax.models import thesis_reduced_vertical
+
+    A, B = (np.asarray(m, float) for m in thesis_reduced_vertical(p))
+    t = np.arange(0.0, 2.0 + 5e-4, 1e-3)
+    u = np.stack([np.zeros_like(t), np.ones_like(t)], axis=1)
+    C = np.array([[0.0, 0.0, 1.0]])
+    res = {"t": t}
+    K_thesis = np.array([[-10264.11, -8.10, 30817.61], [5223.00, 0.0, -14923.96]])  # eq. 98
+    for tag, KK in (("placed", K), ("printed_eq98", K_thesis)):
+        for name, scale in (("fig24", 1.0), ("fig26", 100.0)):
+            sys_ = scipy.signal.StateSpace(A - B @ KK, B * scale, C, np.zeros((1, 2)))
+            _, y, _ = scipy.signal.lsim(sys_, u, t)
+            res[f"{name}_{tag}"] = y * float(p.rp4v)
+    return {k: (float(v[-1]) if k != "t" else None) for k, v in res.items() if k != "t"} | {
+        "_arrays": res}
+
+
+def thesis_figures(p, K, plot_dir: Path) -> list[str]:
+    from robotau_jax._io import atomic_savefig, pyplot
+
+    res = appendix_g_step(p, K)["_arrays"]
+    plt = pyplot()
+    paths = []
+    for name, title in (("fig24", "POSIÇÃO: ALOCAÇÃO DE PÓLOS (Figura 24)"),
+                        ("fig26", "POSIÇÃO: ALOCAÇÃO DE PÓLOS + GANHO PROPORCIONAL (Figura 26)")):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.plot(res["t"], res[f"{name}_printed_eq98"], label="K1 as printed (eq. 98)")
+        ax.plot(res["t"], res[f"{name}_placed"], "--", label="K1 from place_poles")
+        if name == "fig26":
+            ax.axhline(1.0, color="k", lw=0.5)
+        ax.set(title=title, xlabel="Tempo (s)", ylabel="Translação do eixo vertical (m)")
+        ax.grid(True)
+        ax.legend()
+        path = plot_dir / f"{name}.png"
+        atomic_savefig(fig, path)
+        plt.close(fig)
+        paths.append(str(path))
+    return paths
+
+
+# ---------------------------------------------------------------------------------------------
+def cmd_tune(args):
+    import json
+
+    from identification import tune as T
+    from identification.cli import emit, CLIError
+    from robotau_jax._io import atomic_write_text
+
+    if args.robust < 0:
+        raise CLIError("--robust N must be >= 0")
+    if not 0 <= args.spread < 1:
+        raise CLIError("--spread must be in [0, 1)")
+    prob = T.make_problem(args.model, args.joint, args.preset, args.step)
+    result = compare(args.controller, prob, steps=args.steps, lr=args.lr, loss=args.loss,
+                     robust=args.robust, spread=args.spread, seed=args.seed)
+    if args.out:
+        atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    lines = [f"{args.controller} on {args.model}, joint {args.joint}: {result['baseline_design']}"]
+    for jn in result["tuned"]:
+        b, t = result["baseline"].get(jn, {}), result["tuned"][jn]
+        lines.append(f"  {jn}: ISE {b.get('ise')} -> {t.get('ise')}, overshoot "
+                     f"{t.get('overshoot_pct')} %, settling {t.get('settling_time_s')} s, "
+                     f"peak {t.get('peak_voltage')} V")
+    emit(args, result, "\n".join(lines))
+    return 0
+
+
+def compare(kind, prob, *, steps=40, lr=0.05, loss="ise", robust=0, spread=0.3, seed=0):
+    """Baseline (thesis design, or classical PID where the thesis design fails or does not
+    exist) and the tuned controller on the same plant and step."""
+    from identification import tune as T
+
+    baseline_kind, baseline_gains, note = baseline_for(prob)
+    base = T.evaluate(baseline_kind, baseline_gains, prob)
+    gains, hist = T.tune(kind, prob, steps=steps, lr=lr, loss=loss, robust=robust, spread=spread,
+                         seed=seed)
+    tuned = T.evaluate(kind, gains, prob)
+    out = {"baseline": base, "tuned": tuned, "gains": T.gains_json(gains),
+           "baseline_design": note, "controller": kind, "model": prob.model_name,
+           "step": {"q0": [float(v) for v in prob.q0], "q1": [float(v) for v in prob.q1],
+                    "t_end_s": float(prob.ts[-1])},
+           "loss": {"kind": loss, "initial": hist[0], "final": hist[-1], "best": min(hist),
+                    "steps": steps}}
+    if robust:
+        out["robust"] = {"n": robust, "spread": spread,
+                         "tuned": T.evaluate_batch(kind, gains, prob, robust, spread, seed + 1),
+                         "baseline": T.evaluate_batch(baseline_kind, baseline_gains, prob, robust,
+                                                      spread, seed + 1)}
+    return out
+
+
+def baseline_for(prob):
+    """The thesis's design where it applies and is stable on this plant, else classical PID."""
+    from identification import tune as T
+
+    mask = prob.mask
+    if mask[2] and not mask[:2].any():
+        g = T.thesis_gains(prob.p)
+        if T.is_stable_design("state", g, prob):
+            return "state", g, ("thesis design: K1 row 2 (place on the reduced model of this "
+                                "preset, poles -3.1 -6 -31) + K2 = 100 V/m")
+        note = ("thesis design unstable on this plant (solve failed, diverged or did not come "
+                "to rest); baseline: classical PID")
+    else:
+        note = "the thesis designs only the vertical link; baseline: classical PID"
+    return "pid", T.classical_pid_gains(prob.p), note
+
+
+# ---------------------------------------------------------------------------------------------
+def cmd_track(args):
+    import json
+
+    import jax.numpy as jnp
+
+    from identification import tune as T
+    from identification.cli import emit, CLIError
+    from robotau_jax.params import preset
+
+    p = preset()
+    if args.gains:
+        try:
+            raw = json.loads(Path(args.gains).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise CLIError(f"--gains: cannot read {args.gains}: {e}") from None
+        gains = {k: jnp.asarray(v, float) for k, v in raw.get("gains", raw).items()}
+    else:
+        gains = T.initial_gains(args.controller, p)
+    out = T.track(args.controller, gains, args.path, p)
+    if isinstance(out, dict):
+        raise CLIError("tracking simulation failed (solver error or divergence)")
+    res, arrays = out
+    res.update(path=args.path, controller=args.controller, model="lagrange")
+    if args.plot:
+        plot_tracking(arrays, args.plot, f"{args.controller} on the thesis's {args.path}")
+        res["plot"] = args.plot
+    emit(args, res)
+    return 0
+
+
+def plot_tracking(a, path, title):
+    from robotau_jax._io import atomic_savefig, pyplot
+
+    plt = pyplot()
+    fig, axs = plt.subplots(2, 2, figsize=(10, 7))
+    names = ("θ [rad]", "r [m]", "z [m]")
+    for j in range(3):
+        ax = axs.flat[j]
+        ax.plot(a["ts"], a["q_ref"][:, j] - a["q"][:, j])
+        ax.set(xlabel="t [s]", ylabel=f"error {names[j]}")
+        ax.grid(True)
+    ax = axs.flat[3]
+    ax.plot(a["p_ref"][:, 0], a["p_ref"][:, 1], "k--", label="reference")
+    ax.plot(a["p"][:, 0], a["p"][:, 1], label="arm")
+    ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal")
+    ax.legend()
+    ax.grid(True)
+    fig.suptitle(title)
+    atomic_savefig(fig, path)
+    plt.close(fig)
