@@ -1,0 +1,272 @@
+"""``robotau sweep`` (jit-batched parameter sweeps) and ``robotau bench`` (against scipy)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from identification.cli import CLIError, emit
+
+MODES = ("pid-track", "pid-step")
+
+
+def register(subparsers, parent) -> None:
+    p = subparsers.add_parser(
+        "sweep", parents=[parent],
+        help="evaluate a grid (or random draws) of parameter sets in one jit-batched simulation",
+        description="Sweep parameters over a grid (--param NAME=LO:HI:N, factorial) or random "
+                    "draws (--samples N, --param NAME=LO:HI[:N]). All sets run in one "
+                    "jit-compiled, vmapped simulation, chunked, sharded over every JAX device. "
+                    "A member that diverges or hits the step limit gets ok=0 and NaN metrics.")
+    p.add_argument("--model", default="lagrange", help="model name (default lagrange)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=LO:HI:N",
+                   help="swept parameter (repeat for several)")
+    p.add_argument("--log", action="store_true", help="log-spaced grid / log-uniform draws")
+    p.add_argument("--samples", type=int, metavar="N", help="N random draws instead of a grid")
+    p.add_argument("--seed", type=int, default=0, help="seed of --samples (default 0)")
+    p.add_argument("--params", metavar="F.json", help="base parameters (default thesis_tables)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--input", metavar="F.csv",
+                     help="open-loop voltages: columns t, u_b, u_h, u_v (missing = 0 V); "
+                          "optional measured theta, r, z give the RMS error per joint")
+    src.add_argument("--step", metavar="JOINT=VOLTS",
+                     help="open-loop voltage step (gravity held on z); metrics of the link speed")
+    src.add_argument("--controller", choices=MODES,
+                     help="pid-track: PID tracking of the 16 s out-and-back reference (tracking "
+                          "error); pid-step: PID position step --ref JOINT=DELTA (step metrics)")
+    p.add_argument("--ref", default="vertical=0.01", metavar="JOINT=DELTA",
+                   help="position step for --controller pid-step, rad or m (default vertical=0.01)")
+    for g, default in (("kp", "1000,20000,20000"), ("ki", "500,5000,20000"), ("kd", "50,500,500")):
+        p.add_argument(f"--{g}", default=default, metavar="B,H,V",
+                       help=f"PID gains per joint, V/rad and V/m (default {default})")
+    p.add_argument("--t-final", type=float, metavar="S",
+                   help="run length (default 16 s for pid-track, 2 s for steps; --input: its t)")
+    p.add_argument("--rate", type=float, default=1000.0, help="sample rate of the metrics [Hz]")
+    p.add_argument("--max-steps", type=int, default=50_000,
+                   help="solver step limit per member (a member hitting it is marked)")
+    p.add_argument("--chunk", type=int, default=64, help="members per compiled batch (memory bound)")
+    p.add_argument("--out", required=True, metavar="F.csv", help="output table")
+    p.add_argument("--plot", metavar="F.png", help="heat map (two parameters) or metric plot")
+    p.add_argument("--metric", help="metric to plot (default the first)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="multi-host: jax.distributed coordinator (with --num-processes/--process-id)")
+    p.add_argument("--num-processes", type=int)
+    p.add_argument("--process-id", type=int)
+    p.set_defaults(func=run_sweep)
+
+    b = subparsers.add_parser(
+        "bench", parents=[parent],
+        help="benchmark the jit-batched simulation against a scipy solve_ivp loop",
+        description="Times (a) a batch of forward simulations of the lagrange model (16 s PID "
+                    "tracking) against solve_ivp LSODA/RK45 looping over the same parameter sets "
+                    "with a hand-written NumPy right-hand side, (b) the reverse-mode gradient over "
+                    "one forward run, (c) its peak memory; writes docs/benchmarks.md.")
+    b.add_argument("--batch", type=int, default=256, help="parameter sets (default 256)")
+    b.add_argument("--scipy-subset", type=int, default=16,
+                   help="members timed with scipy, extrapolated to --batch (default 16)")
+    b.add_argument("--member-vmap", action="store_true",
+                   help="also time the sweep's per-member vmap (robotau sweep's path)")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--doc", default="docs/benchmarks.md", help="markdown report to write ('' = none)")
+    b.set_defaults(func=run_bench)
+
+
+def _floats3(text: str, what: str) -> tuple[float, float, float]:
+    try:
+        v = [float(s) for s in text.split(",")]
+    except ValueError:
+        raise CLIError(f"--{what} {text!r}: expected three numbers B,H,V") from None
+    if len(v) == 1:
+        v = v * 3
+    if len(v) != 3:
+        raise CLIError(f"--{what} {text!r}: expected three numbers B,H,V")
+    return tuple(v)
+
+
+def _joint_value(text: str, flag: str) -> tuple[str, float]:
+    from robotau_jax.simulate import joint_index
+
+    if "=" not in text:
+        raise CLIError(f"{flag} {text!r}: expected JOINT=VALUE (e.g. vertical=5)")
+    j, v = text.split("=", 1)
+    joint_index(j.strip())
+    try:
+        return j.strip(), float(v)
+    except ValueError:
+        raise CLIError(f"{flag} {text!r}: {v!r} is not a number") from None
+
+
+def _table(args):
+    from identification import sweep as S
+
+    if not args.param:
+        raise CLIError("give at least one --param NAME=LO:HI:N")
+    specs = [S.parse_param(t, need_n=args.samples is None) for t in args.param]
+    if args.samples is not None:
+        return specs, S.random_samples(specs, args.samples, args.log, args.seed)
+    return specs, S.grid(specs, args.log)
+
+
+def _member_fn(args, model):
+    from identification import sweep as S
+
+    gains = dict(kp=_floats3(args.kp, "kp"), ki=_floats3(args.ki, "ki"), kd=_floats3(args.kd, "kd"))
+    if args.input:
+        from identification.csvio import read_table
+
+        tab = read_table(args.input, ("t",), ("u_b", "u_h", "u_v", "theta", "r", "z"),
+                         allow_other=False)
+        ts = tab["t"]
+        if len(ts) < 2:
+            raise CLIError(f"{args.input}: need at least two samples")
+        us = np.column_stack([tab.get(c, np.zeros_like(ts)) for c in ("u_b", "u_h", "u_v")])
+        meas = None
+        if any(c in tab for c in ("theta", "r", "z")):
+            meas = np.column_stack([tab.get(c, np.full_like(ts, np.nan)) for c in ("theta", "r", "z")])
+        fn = S.input_member(model, ts, us, meas, max_steps=args.max_steps)
+        if meas is not None:
+            missing = [c for c in ("theta", "r", "z") if c not in tab]
+            if missing:
+                print(f"robotau sweep: no measured {missing}: their rms_error is NaN", file=sys.stderr)
+        return fn, "input"
+    t_final = args.t_final or (16.0 if args.controller == "pid-track" else 2.0)
+    if t_final <= 0:
+        raise CLIError("--t-final must be positive")
+    n = max(2, int(round(t_final * args.rate)) + 1)
+    ts = np.linspace(0.0, t_final, n)
+    if args.step:
+        j, volts = _joint_value(args.step, "--step")
+        return S.voltage_step_member(model, ts, j, volts, max_steps=args.max_steps), "step"
+    if args.controller == "pid-track":
+        return S.tracking_member(model, ts, max_steps=args.max_steps, **gains), "track"
+    j, delta = _joint_value(args.ref, "--ref")
+    return S.pid_step_member(model, ts, j, delta, max_steps=args.max_steps, **gains), "pid-step"
+
+
+def run_sweep(args) -> int:
+    import jax
+
+    if args.coordinator:
+        if args.num_processes is None or args.process_id is None:
+            raise CLIError("--coordinator needs --num-processes and --process-id")
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+
+    import robotau_jax  # noqa: F401  (float64)
+    from identification import sweep as S
+    from identification.csvio import write_table
+    from robotau_jax.models import get_model
+    from robotau_jax.params import load_params, preset
+
+    if args.chunk < 1:
+        raise CLIError("--chunk must be at least 1")
+    model = get_model(args.model)
+    base = load_params(args.params) if args.params else preset()
+    specs, values = _table(args)
+    batched = S.stack_params(base, values)
+    fn, kind = _member_fn(args, model)
+    total = S.batch_size(values)
+    main = jax.process_index() == 0
+    progress = None if (args.no_progress or not main) else S.progress_bar("robotau sweep")
+    res = S.evaluate(fn, batched, chunk_size=args.chunk, progress=progress)
+
+    columns = {"index": np.arange(total)}
+    columns.update({k: np.asarray(v) for k, v in values.items()})
+    metric_names = [k for k in res if k not in ("ok", "num_steps")]
+    columns.update({k: res[k] for k in metric_names})
+    columns["ok"] = res["ok"]
+    columns["num_steps"] = res["num_steps"]
+    n_bad = int(total - np.sum(res["ok"]))
+    out = {"out": args.out, "members": total, "failed": n_bad, "devices": jax.device_count(),
+           "metrics": metric_names, "kind": kind}
+    if main:
+        protect = [args.input] if args.input else []
+        write_table(args.out, columns, protect=protect)
+        if args.plot:
+            metric = args.metric or metric_names[0]
+            if metric not in res:
+                raise CLIError(f"--metric {metric!r}: not a metric of this sweep; one of {metric_names}")
+            _plot(args.plot, specs, values, res, metric, grid=args.samples is None, log=args.log)
+            out["plot"] = args.plot
+        good = res["ok"].astype(bool)
+        summary = {k: (float(np.nanmin(res[k][good])), float(np.nanmax(res[k][good])))
+                   for k in metric_names if good.any()}
+        out["range"] = summary
+        lines = [f"sweep of {total} parameter sets on {jax.device_count()} device(s) -> {args.out}",
+                 f"failed members (ok=0): {n_bad}"]
+        lines += [f"  {k:>20s}: {lo:.4g} .. {hi:.4g}" for k, (lo, hi) in summary.items()]
+        emit(args, out, "\n".join(lines))
+    return 0
+
+
+def _plot(path, specs, values, res, metric, *, grid: bool, log: bool) -> None:
+    from robotau_jax._io import atomic_savefig, pyplot
+
+    plt = pyplot()
+    z = np.where(res["ok"].astype(bool), res[metric], np.nan)
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    names = [s.name for s in specs]
+    if len(specs) == 2 and grid:
+        a, b = specs
+        zz = z.reshape(a.n, b.n)
+        xa, xb = np.unique(values[a.name]), np.unique(values[b.name])
+        im = ax.pcolormesh(xb, xa, np.ma.masked_invalid(zz), shading="nearest")
+        bad = ~np.isfinite(zz)
+        if bad.any():
+            ii, jj = np.nonzero(bad)
+            ax.plot(xb[jj], xa[ii], "kx", ms=6, label="failed")
+            ax.legend(loc="upper right", fontsize=8)
+        fig.colorbar(im, ax=ax, label=metric)
+        ax.set_xlabel(b.name)
+        ax.set_ylabel(a.name)
+    elif len(specs) == 2:
+        sc = ax.scatter(values[names[1]], values[names[0]], c=z, s=18)
+        fig.colorbar(sc, ax=ax, label=metric)
+        ax.set_xlabel(names[1])
+        ax.set_ylabel(names[0])
+    else:
+        x = values[names[0]]
+        order = np.argsort(x)
+        ax.plot(x[order], z[order], "o-" if grid and len(specs) == 1 else "o", ms=3)
+        ax.set_xlabel(names[0] + ("" if len(specs) == 1 else " (other parameters vary)"))
+        ax.set_ylabel(metric)
+    if log:
+        ax.set_xscale("log")
+        if len(specs) == 2:
+            ax.set_yscale("log")
+    ax.set_title(f"robotau sweep: {metric}")
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def run_bench(args) -> int:
+    import robotau_jax  # noqa: F401
+    from identification import bench
+
+    if args.batch < 1:
+        raise CLIError("--batch must be at least 1")
+    if args.scipy_subset < 1:
+        raise CLIError("--scipy-subset must be at least 1")
+
+    def log(s):
+        print(f"robotau bench: {s}", file=sys.stderr, flush=True)
+
+    res = bench.run(args.batch, scipy_subset=args.scipy_subset, seed=args.seed, log=log,
+                    member_vmap=args.member_vmap)
+    if args.doc:
+        bench.write_markdown(res, Path(args.doc))
+        res["doc"] = args.doc
+    text = "\n".join([
+        f"batch {res['batch']}: diffrax {res['diffrax_s']:.2f} s, scipy LSODA {res['scipy_lsoda_s']:.1f} s, "
+        f"RK45 {res['scipy_rk45_s']:.1f} s -> {res['speedup_vs_lsoda']:.0f}x vs LSODA",
+        f"gradient / forward: {res['grad_over_forward']:.2f}x, peak memory {res['grad_peak_mem_mb']:.1f} MB",
+    ])
+    emit(args, res, text)
+    return 0
+
+
+__all__ = ["register"]
+del argparse

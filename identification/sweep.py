@@ -1,0 +1,429 @@
+r"""jit-batched parameter sweeps: one compiled, vmapped simulation over many parameter sets.
+
+A sweep is a table of parameter sets (a grid, or random draws) over some of the
+:class:`~robotau_jax.params.Params` leaves, evaluated by *one* jit-compiled function
+
+    metrics = shard_map(vmap(member))(params_chunk)
+
+where ``member(p) -> {name: scalar}`` simulates one parameter set and reduces its trajectory to a
+few numbers (step-response metrics, tracking error). The batch is cut into fixed-size chunks
+(bounded memory, one compilation), and each chunk's batch axis is sharded over every JAX device
+with :class:`jax.sharding.NamedSharding` on a 1-D mesh; ``shard_map`` lets each device run its own
+vmapped ``while`` loop, so a device stops when *its* members are done and no collective runs per
+solver step. A chunk that does not divide evenly is padded with copies of its last member.
+
+Failures are per member: every simulation runs with ``throw=False``; a member that hits the step
+limit or goes non-finite gets ``ok = 0`` and NaN metrics, and, since vmap keeps members
+independent, the other members' results are unchanged (``tests/test_sweep.py`` checks this).
+
+Multi-host: call ``jax.distributed.initialize(...)`` in every process before the sweep
+(``robotau sweep --coordinator … --num-processes … --process-id …``); ``jax.devices()`` then
+lists every host's devices, every process builds the same parameter table (grids are
+deterministic and random draws are seeded), each feeds only its addressable shards
+(:func:`jax.make_array_from_callback`) and the results are gathered to every process.
+
+Step-response and tracking metrics are implemented here (``robotau_jax.metrics`` did not exist
+when this was written); they follow the names of the control issue: ``ise``, ``overshoot_pct``,
+``settling_time_s``, ``steady_state_error``, ``peak_voltage``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from robotau_jax.controllers import PID, motor_to_link_ratio
+from robotau_jax.models.layout import LINK, MOTOR, N_Q
+from robotau_jax.params import PARAM_NAMES, Params
+from robotau_jax.references import Reference, StepReference
+from robotau_jax.simulate import ConstantInput, SampledInput, joint_index, simulate
+
+BATCH_AXIS = "batch"
+
+
+# --- the parameter table --------------------------------------------------------------------
+@dataclass(frozen=True)
+class ParamSpec:
+    """One swept parameter: ``NAME=LO:HI:N`` (N points on a grid) or ``NAME=LO:HI`` (draws)."""
+
+    name: str
+    lo: float
+    hi: float
+    n: int | None = None
+
+
+_SPEC = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*=\s*([^:]+):([^:]+)(?::([^:]+))?\s*$")
+
+
+def parse_param(text: str, *, need_n: bool = True) -> ParamSpec:
+    """Parse ``NAME=LO:HI:N``; errors name the offending part and list the valid names."""
+    m = _SPEC.match(text)
+    if not m:
+        raise ValueError(f"--param {text!r}: expected NAME=LO:HI:N (e.g. KT2v=1e4:4e4:5)")
+    name, lo_s, hi_s, n_s = m.groups()
+    if name not in PARAM_NAMES:
+        raise ValueError(f"--param {text!r}: unknown parameter {name!r}. "
+                         f"Valid names: {', '.join(PARAM_NAMES)}")
+    try:
+        lo, hi = float(lo_s), float(hi_s)
+    except ValueError:
+        raise ValueError(f"--param {text!r}: LO and HI must be numbers") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"--param {text!r}: LO and HI must be finite")
+    if lo > hi:
+        raise ValueError(f"--param {text!r}: LO ({lo:g}) is above HI ({hi:g})")
+    n = None
+    if n_s is not None:
+        try:
+            n = int(n_s)
+        except ValueError:
+            raise ValueError(f"--param {text!r}: N must be an integer, got {n_s!r}") from None
+        if n < 1:
+            raise ValueError(f"--param {text!r}: N must be at least 1")
+        if n == 1 and lo != hi:
+            raise ValueError(f"--param {text!r}: N = 1 needs LO == HI")
+    elif need_n:
+        raise ValueError(f"--param {text!r}: missing N (NAME=LO:HI:N); only --samples draws "
+                         "take NAME=LO:HI")
+    return ParamSpec(name, lo, hi, n)
+
+
+def _check_specs(specs: Sequence[ParamSpec], log: bool) -> None:
+    if not specs:
+        raise ValueError("give at least one --param NAME=LO:HI:N")
+    names = [s.name for s in specs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"--param: parameter(s) {dup} given more than once")
+    if log:
+        bad = [s.name for s in specs if s.lo <= 0]
+        if bad:
+            raise ValueError(f"--log needs LO > 0; not so for {bad}")
+
+
+def grid(specs: Sequence[ParamSpec], log: bool = False) -> dict[str, np.ndarray]:
+    """The full factorial grid, flattened in C order (last parameter fastest)."""
+    _check_specs(specs, log)
+    axes = []
+    for s in specs:
+        if s.n is None:
+            raise ValueError(f"--param {s.name}: a grid needs N (NAME=LO:HI:N)")
+        axes.append(np.geomspace(s.lo, s.hi, s.n) if log else np.linspace(s.lo, s.hi, s.n))
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return {s.name: m.ravel() for s, m in zip(specs, mesh)}
+
+
+def random_samples(specs: Sequence[ParamSpec], n: int, log: bool = False,
+                   seed: int = 0) -> dict[str, np.ndarray]:
+    """``n`` independent uniform (or log-uniform with ``log``) draws in each ``[LO, HI]``."""
+    _check_specs(specs, log)
+    if n < 1:
+        raise ValueError("--samples must be at least 1")
+    rng = np.random.default_rng(seed)
+    out = {}
+    for s in specs:
+        u = rng.random(n)
+        out[s.name] = (np.exp(np.log(s.lo) + u * (np.log(s.hi) - np.log(s.lo))) if log
+                       else s.lo + u * (s.hi - s.lo))
+    return out
+
+
+def batch_size(values: Mapping[str, np.ndarray]) -> int:
+    sizes = {len(np.atleast_1d(v)) for v in values.values()}
+    if len(sizes) != 1:
+        raise ValueError(f"parameter columns have different lengths {sorted(sizes)}")
+    return sizes.pop()
+
+
+def stack_params(base: Params, values: Mapping[str, np.ndarray]) -> Params:
+    """A batched ``Params``: every leaf a float64 array of shape ``(B,)`` (swept or broadcast)."""
+    b = batch_size(values)
+    unknown = sorted(set(values) - set(PARAM_NAMES))
+    if unknown:
+        raise ValueError(f"unknown parameter name(s) {unknown}")
+    leaves = {n: np.broadcast_to(np.asarray(values.get(n, getattr(base, n)), float), (b,)).copy()
+              for n in PARAM_NAMES}
+    return Params(**leaves)
+
+
+def take(batched: Params, idx) -> Params:
+    return jax.tree.map(lambda a: np.asarray(a)[idx], batched)
+
+
+def member(batched: Params, k: int) -> Params:
+    """Member ``k`` of a batched ``Params`` as plain floats."""
+    return jax.tree.map(lambda a: float(np.asarray(a)[k]), batched)
+
+
+# --- chunked, sharded, vmapped evaluation ---------------------------------------------------
+def make_mesh(devices=None) -> Mesh:
+    """A 1-D mesh over ``devices`` (default: every JAX device, on every host)."""
+    devs = np.asarray(jax.devices() if devices is None else list(devices))
+    return Mesh(devs, (BATCH_AXIS,))
+
+
+def batched_function(member_fn: Callable[[Params], dict], mesh: Mesh):
+    """``jit(shard_map(vmap(member_fn)))`` over the mesh's batch axis."""
+    spec = P(BATCH_AXIS)
+    fn = jax.shard_map(jax.vmap(member_fn), mesh=mesh, in_specs=spec, out_specs=spec,
+                       check_vma=False)
+    return jax.jit(fn)
+
+
+def _global_array(host: np.ndarray, sharding: NamedSharding):
+    # every process holds the whole host table; each feeds only its addressable shards
+    return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
+
+
+def _to_host(x) -> np.ndarray:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+def evaluate(member_fn: Callable[[Params], dict], batched: Params, *, chunk_size: int = 64,
+             devices=None, progress: Callable[[int, int], None] | None = None,
+             compiled=None) -> dict[str, np.ndarray]:
+    """Evaluate ``member_fn`` on every member of ``batched`` (leaves of shape ``(B,)``).
+
+    Chunks of ``chunk_size`` members (rounded up to a multiple of the device count, and down to
+    the batch when it is smaller) are sharded over ``devices``; the jitted function is compiled
+    once. ``progress(done, total)`` is called after each chunk. Returns ``{name: (B,) array}``.
+    """
+    mesh = make_mesh(devices)
+    n_dev = mesh.devices.size
+    total = int(np.asarray(batched.Jmb).shape[0])
+    chunk = max(1, min(int(chunk_size), total))
+    chunk = -(-chunk // n_dev) * n_dev
+    fn = batched_function(member_fn, mesh) if compiled is None else compiled
+    sharding = NamedSharding(mesh, P(BATCH_AXIS))
+    host = jax.tree.map(np.asarray, batched)
+    outs: list[dict] = []
+    for start in range(0, total, chunk):
+        stop = min(start + chunk, total)
+        idx = np.arange(start, start + chunk)
+        idx = np.minimum(idx, stop - 1)          # pad with copies of the last member
+        part = jax.tree.map(lambda a: _global_array(a[idx], sharding), host)
+        res = fn(part)
+        res = jax.tree.map(_to_host, res)
+        outs.append({k: v[: stop - start] for k, v in res.items()})
+        if progress is not None:
+            progress(stop, total)
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
+def progress_bar(label: str = "sweep", stream=None, width: int = 30):
+    """A text progress bar for :func:`evaluate` (on stderr by default)."""
+    import sys
+    import time
+
+    stream = sys.stderr if stream is None else stream
+    t0 = time.perf_counter()
+
+    def update(done: int, total: int) -> None:
+        frac = done / total
+        bar = "#" * int(round(width * frac))
+        el = time.perf_counter() - t0
+        stream.write(f"\r{label} [{bar:<{width}}] {done}/{total} {el:6.1f}s")
+        if done >= total:
+            stream.write("\n")
+        stream.flush()
+
+    return update
+
+
+# --- metrics --------------------------------------------------------------------------------
+def step_metrics(ts, y, target, y_start, u, band: float = 0.02) -> dict:
+    r"""Step-response metrics of one response ``y(ts)`` towards ``target`` from ``y_start``.
+
+    ``ise = ∫(target − y)² dt`` (trapezoid); ``overshoot_pct`` = 100·max(0, peak past the
+    target)/|Δ| with Δ = target − y_start; ``settling_time_s`` = first time after which
+    |y − target| ≤ band·|Δ| for good (``inf`` if the last sample is outside the band);
+    ``steady_state_error = target − y(t_end)``; ``peak_voltage = max |u|`` over joints and time.
+    """
+    e = target - y
+    ise = jnp.trapezoid(e**2, ts)
+    delta = target - y_start
+    sgn = jnp.where(delta >= 0, 1.0, -1.0)
+    mag = jnp.abs(delta)
+    over = jnp.max(sgn * (y - target))
+    overshoot = 100.0 * jnp.maximum(over, 0.0) / jnp.where(mag > 0, mag, 1.0)
+    outside = jnp.abs(e) > band * mag
+    last_out = jnp.max(jnp.where(outside, jnp.arange(ts.shape[0]), -1))
+    settle = jnp.where(last_out < 0, ts[0],
+                       jnp.where(last_out >= ts.shape[0] - 1, jnp.inf,
+                                 ts[jnp.minimum(last_out + 1, ts.shape[0] - 1)]))
+    return {"ise": ise, "overshoot_pct": overshoot, "settling_time_s": settle - ts[0],
+            "steady_state_error": e[-1], "peak_voltage": jnp.max(jnp.abs(u))}
+
+
+def _mark(metrics: dict, traj) -> dict:
+    ok = traj.ok
+    out = {k: jnp.where(ok, v, jnp.nan) for k, v in metrics.items()}
+    out["ok"] = ok.astype(jnp.int32)
+    out["num_steps"] = traj.num_steps
+    return out
+
+
+# --- scenarios: member functions for the CLI, the tests and the benchmark -------------------
+class CosineReference(Reference):
+    r"""Out-and-back reference ``q(t) = q0 + Δ·(1 − cos(2πt/T))/2``: at rest at t = 0 and T."""
+
+    q0: jnp.ndarray
+    dq: jnp.ndarray
+    period: float = 16.0
+
+    def __call__(self, t):
+        w = 2.0 * jnp.pi / self.period
+        q = self.q0 + self.dq * 0.5 * (1.0 - jnp.cos(w * t))
+        qd = self.dq * (0.5 * w) * jnp.sin(w * t)
+        qdd = self.dq * (0.5 * w * w) * jnp.cos(w * t)
+        return q, qd, qdd
+
+
+# The tracking task of the sweep's ``--controller pid-track`` and of ``robotau bench``.
+TRACK_Q0 = (math.pi / 2, 0.5, 0.5)        # θ [rad], r [m], z [m]: mid-workspace
+TRACK_DQ = (0.3, 0.05, 0.05)              # out-and-back amplitude
+TRACK_T = 16.0                            # [s], the thesis's trajectory time (Apêndice E)
+PID_KP = (1000.0, 20000.0, 20000.0)       # [V/rad], [V/m], [V/m]
+PID_KI = (500.0, 5000.0, 20000.0)
+PID_KD = (50.0, 500.0, 500.0)
+
+
+def gravity_feedforward(p: Params):
+    """Voltage holding the z carriage at rest: Ra·m2·g·rp3v/(iv·Kt) (≈ 14.6 V nominal)."""
+    return jnp.stack([0.0 * p.g, 0.0 * p.g, p.Rav * p.m2 * p.g * p.rp3v / (p.iv * p.Ktv)])
+
+
+def held_state(p: Params, link) -> jnp.ndarray:
+    r"""Static equilibrium under gravity with the motor encoders reading ``link``.
+
+    The controller sees only the motor encoders, so holding the encoders at z₀ the carriage
+    hangs lower by the belt stretch s = m2·g/KT2v + m2·g·rp3v²/KT1v (≈ 1 cm nominal). θ and r
+    carry no static load (belts unstretched). The motor torque balancing it is
+    :func:`gravity_feedforward`.
+    """
+    th, r, z_enc = (jnp.asarray(v, float) for v in link)
+    w = p.m2 * p.g
+    e2 = w / p.KT2v                    # rp3v·θ2v − z
+    e1 = -w * p.rp3v / p.KT1v          # θ2v − θ1v/iv
+    z = z_enc - e2 + p.rp3v * e1
+    th2v = (z + e2) / p.rp3v
+    th1v = p.iv * (th2v - e1)
+    q = jnp.stack([p.ib**2 * th, p.ib * th, th, p.ih * r / p.rp3h, r / p.rp3h, r,
+                   th1v, th2v, z])
+    return jnp.concatenate([q, jnp.zeros(N_Q)])
+
+
+def tracking_controller(p: Params, kp=PID_KP, ki=PID_KI, kd=PID_KD, q0=TRACK_Q0, dq=TRACK_DQ,
+                        period=TRACK_T) -> PID:
+    ref = CosineReference(jnp.asarray(q0, float), jnp.asarray(dq, float), float(period))
+    return PID(p, ref, jnp.asarray(kp, float), jnp.asarray(ki, float), jnp.asarray(kd, float),
+               u_ff=gravity_feedforward(p))
+
+
+def tracking_member(model, ts, *, kp=PID_KP, ki=PID_KI, kd=PID_KD, q0=TRACK_Q0, dq=TRACK_DQ,
+                    max_steps: int = 50_000, rtol: float = 1e-6, atol: float = 1e-8):
+    """PID tracking of the out-and-back reference: RMS/max link error per joint, peak voltage."""
+    ts = jnp.asarray(ts, float)
+    period = float(ts[-1] - ts[0])
+
+    def fn(p: Params) -> dict:
+        ctrl = tracking_controller(p, kp, ki, kd, q0, dq, period)
+        y0 = held_state(p, q0)
+        tr = simulate(model, p, y0, ts, controller=ctrl, throw=False, max_steps=max_steps,
+                      rtol=rtol, atol=atol)
+        qref = jax.vmap(lambda t: ctrl.ref(t)[0])(ts)
+        e = tr.ys[:, jnp.array(LINK)] - qref
+        m = {}
+        for k, n in enumerate(("theta", "r", "z")):
+            m[f"rms_error_{n}"] = jnp.sqrt(jnp.mean(e[:, k] ** 2))
+            m[f"max_error_{n}"] = jnp.max(jnp.abs(e[:, k]))
+        m["peak_voltage"] = jnp.max(jnp.abs(tr.us))
+        return _mark(m, tr)
+
+    return fn
+
+
+def pid_step_member(model, ts, joint: str, delta: float, *, kp=PID_KP, ki=PID_KI, kd=PID_KD,
+                    q0=TRACK_Q0, max_steps: int = 50_000, rtol=1e-6, atol=1e-8):
+    """Closed-loop position step of ``delta`` (rad or m) on one joint: :func:`step_metrics`."""
+    k = joint_index(joint)
+    ts = jnp.asarray(ts, float)
+    q0a = jnp.asarray(q0, float)
+    q1 = q0a.at[k].add(delta)
+
+    def fn(p: Params) -> dict:
+        ref = StepReference(q0a, q1, 0.0)
+        ctrl = PID(p, ref, jnp.asarray(kp, float), jnp.asarray(ki, float),
+                   jnp.asarray(kd, float), u_ff=gravity_feedforward(p))
+        y0 = held_state(p, q0)
+        tr = simulate(model, p, y0, ts, controller=ctrl, throw=False, max_steps=max_steps,
+                      rtol=rtol, atol=atol)
+        # the controlled quantity: the encoder-measured link position (belt sag is static)
+        y = tr.ys[:, MOTOR[k]] / motor_to_link_ratio(p)[k]
+        return _mark(step_metrics(ts, y, q1[k], q0a[k], tr.us), tr)
+
+    return fn
+
+
+def voltage_step_member(model, ts, joint: str, volts: float, *, q0=TRACK_Q0,
+                        max_steps: int = 50_000, rtol=1e-6, atol=1e-8):
+    """Open-loop voltage step on one joint (gravity held by the feedforward on z).
+
+    The open-loop position integrates, so the metrics are those of the *link speed* of the
+    stepped joint, with its value at the end of the run as the target.
+    """
+    k = joint_index(joint)
+    ts = jnp.asarray(ts, float)
+
+    def fn(p: Params) -> dict:
+        u = gravity_feedforward(p).at[k].add(volts)
+        tr = simulate(model, p, held_state(p, q0), ts, input=ConstantInput(u), throw=False,
+                      max_steps=max_steps, rtol=rtol, atol=atol)
+        v = tr.ys[:, N_Q + LINK[k]]
+        m = step_metrics(ts, v, v[-1], 0.0 * v[0], tr.us)
+        m["final_speed"] = v[-1]
+        return _mark(m, tr)
+
+    return fn
+
+
+def input_member(model, ts, us, measured=None, *, q0=TRACK_Q0, max_steps: int = 100_000,
+                 rtol=1e-6, atol=1e-8, hold: str = "linear"):
+    """Open-loop voltages ``us`` (n×3) at ``ts``; with ``measured`` link positions (n×3, NaN for
+    a joint not measured), the RMS error per joint, else the final link positions."""
+    ts = jnp.asarray(ts, float)
+    us = jnp.asarray(us, float)
+    meas = None if measured is None else jnp.asarray(measured, float)
+
+    def fn(p: Params) -> dict:
+        tr = simulate(model, p, held_state(p, q0), ts, input=SampledInput(ts, us, hold=hold),
+                      throw=False, max_steps=max_steps, rtol=rtol, atol=atol)
+        link = tr.ys[:, jnp.array(LINK)]
+        m = {}
+        for k, n in enumerate(("theta", "r", "z")):
+            if meas is not None:
+                e = link[:, k] - meas[:, k]
+                m[f"rms_error_{n}"] = jnp.sqrt(jnp.mean(e**2))
+            m[f"final_{n}"] = link[-1, k]
+        m["peak_voltage"] = jnp.max(jnp.abs(tr.us))
+        return _mark(m, tr)
+
+    return fn
+
+
+__all__ = ["BATCH_AXIS", "CosineReference", "ParamSpec", "batch_size", "batched_function",
+           "evaluate", "grid", "gravity_feedforward", "held_state", "input_member", "make_mesh",
+           "member", "parse_param", "pid_step_member", "progress_bar", "random_samples",
+           "stack_params", "step_metrics", "take", "tracking_controller", "tracking_member",
+           "voltage_step_member"]
