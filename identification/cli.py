@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 
 # topic modules, in the order their subcommands appear in ``robotau --help``
@@ -30,10 +31,26 @@ class CLIError(Exception):
 
 def emit(args, obj: dict, text: str | None = None) -> None:
     """Print the result: exactly one JSON object with ``--json``, else readable text."""
+    obj = _finite(obj)
     if getattr(args, "json", False):
-        print(json.dumps(obj, default=_jsonable))
+        print(json.dumps(obj, default=_jsonable, allow_nan=False))
     else:
         print(text if text is not None else json.dumps(obj, indent=2, default=_jsonable))
+
+
+def _finite(o):
+    """inf/NaN are not JSON: report them as null (e.g. a response that never settles)."""
+    import math
+
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if hasattr(o, "tolist") and not isinstance(o, (str, bytes)):
+        return _finite(o.tolist())
+    return o
 
 
 def _jsonable(o):
@@ -65,7 +82,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Batched commands split their batch over JAX devices; on a CPU-only host, one XLA device per
+# core lets the shards run in parallel. Must be set before JAX is first imported.
+_MULTI_DEVICE_COMMANDS = ("sweep", "bench")
+
+
+def _use_all_cpu_cores(argv) -> None:
+    if argv and argv[0] in _MULTI_DEVICE_COMMANDS and "jax" not in sys.modules:
+        flag = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+
+
 def main(argv: list[str] | None = None) -> int:
+    _use_all_cpu_cores(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
