@@ -24,9 +24,17 @@ The loss (documented in the README)
 normalised ISE, a stiff penalty on overshoot beyond 1 %, and a small control-effort term
 around the hold voltage. The voltage limit is inside the loop (the controllers clip at
 ±Umax, the plant's amplifier clips too), so the gradient sees the saturation.
-Gains are optimised as log-magnitudes (sign fixed from the initial design) with optax Adam;
+Gains are optimised as log-magnitudes (sign fixed from the initial design) with optax Adam,
+optionally after clipping the gradient's global norm (``clip``: ``optax.chain(
+optax.clip_by_global_norm(clip), optax.adam(lr))``, used for the full-state feedback);
 gradients by ``jax.grad`` through ``diffrax.diffeqsolve`` with its default
 ``RecursiveCheckpointAdjoint``.
+
+Controllers: ``pid``, ``state`` (the thesis's reduced-state feedback on θ1, θ̇1, θ2; its
+K1 row 2 + K2 = 100 is the baseline), ``fsf`` (full-state feedback on θ1, θ2, the link and
+their rates plus integral action, initialised by LQI on the linearization at the hold
+equilibrium with the weights :data:`FSF_WEIGHTS`), ``ctc``. :func:`ise_lower_bound` gives the
+ISE no controller within the voltage limit can beat on the vertical step.
 
 Robust tuning draws N plants with every stiffness, damping and inertia (the parameters the
 thesis could not measure) scaled by independent factors uniform in [0.7, 1.3] and optimises
@@ -48,9 +56,9 @@ import numpy as np
 import optax
 
 from robotau_jax import metrics
-from robotau_jax.controllers import (CTC, PID, StateFeedback, drive_reflected, motor_constants,
-                                     motor_to_link_ratio, static_equilibrium, thesis_state_gains,
-                                     voltage_limits)
+from robotau_jax.controllers import (CTC, PID, FullStateFeedback, StateFeedback, drive_reflected,
+                                     lqr_drive_gains, motor_constants, motor_to_link_ratio,
+                                     static_equilibrium, thesis_state_gains, voltage_limits)
 from robotau_jax.models import LINK, SHAFT, get_model
 from robotau_jax.params import Params, preset
 from robotau_jax.references import SampledReference, StepReference
@@ -199,14 +207,32 @@ def ctc_initial_gains(wn=(15.0, 15.0, 15.0)) -> dict:
     return {"kp": wn**2, "kd": 2 * wn}
 
 
-def initial_gains(kind: str, p: Params) -> dict:
+# LQI weights of the full-state design (``robotau_jax.controllers.lqr_weights``), chosen by a
+# small grid over (ti, dv, du, w_belt) on the nominal step (best ISE with overshoot < 5 %):
+# Q = diag(w_belt/dx², w_belt/dx², 1/dx², 0, 0, 1/dv², 1/(dx·ti)²), R = 1/du², dx = 1 mm.
+FSF_WEIGHTS = {"dx": 1e-3, "dv": 0.05, "ti": 0.3, "w_belt": 1e-2, "du": 100.0}
+
+
+def fsf_initial_gains(prob: "StepProblem", weights: dict | None = None) -> dict:
+    """LQI design on the linearization of the plant model at the operating point (the hold
+    equilibrium): ``{"k": (3, 6), "ki": (3,)}``."""
+    g, _ = lqr_drive_gains(prob.model, prob.p, prob.y0, prob.u_hold,
+                           FSF_WEIGHTS if weights is None else weights)
+    return g
+
+
+def initial_gains(kind: str, p: Params, prob: "StepProblem | None" = None) -> dict:
+    if kind == "fsf":
+        if prob is None:
+            prob = make_problem(p=p)
+        return fsf_initial_gains(prob)
     if kind == "pid":
         return classical_pid_gains(p)
     if kind == "state":
         return classical_state_gains(p)
     if kind == "ctc":
         return ctc_initial_gains()
-    raise ValueError(f"unknown controller {kind!r}; use pid|state|ctc")
+    raise ValueError(f"unknown controller {kind!r}; use pid|state|fsf|ctc")
 
 
 def build_controller(kind: str, gains: dict, prob: StepProblem, y_op, ref=None):
@@ -217,9 +243,12 @@ def build_controller(kind: str, gains: dict, prob: StepProblem, y_op, ref=None):
     if kind == "state":
         g = gains if "k" in gains else tunable_to_state(p, gains)
         return StateFeedback(p, ref, g["k"], g["k2"], y_op=y_op, q_op=prob.q0, u_ff=prob.u_hold)
+    if kind == "fsf":
+        return FullStateFeedback(p, ref, gains["k"], gains["ki"], y_op=y_op, q_op=prob.q0,
+                                 u_ff=prob.u_hold)
     if kind == "ctc":
         return CTC(p, ref, gains["kp"], gains["kd"])
-    raise ValueError(f"unknown controller {kind!r}; use pid|state|ctc")
+    raise ValueError(f"unknown controller {kind!r}; use pid|state|fsf|ctc")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -289,9 +318,12 @@ def batch_equilibria(prob: StepProblem, plants: Params):
 
 # ---------------------------------------------------------------------------------------------
 def tune(kind: str, prob: StepProblem, *, steps: int = 60, lr: float = 0.1, loss: str = "ise",
-         robust: int = 0, spread: float = 0.3, seed: int = 0, init: dict | None = None):
-    """Adam on the log-gains. Returns (best gains, history of losses)."""
-    g0 = initial_gains(kind, prob.p) if init is None else init
+         robust: int = 0, spread: float = 0.3, seed: int = 0, init: dict | None = None,
+         clip: float | None = None):
+    """Adam on the log-gains (``clip``: clip the gradient's global norm first,
+    ``optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))``). Returns (best gains,
+    history of losses)."""
+    g0 = initial_gains(kind, prob.p, prob) if init is None else init
     g0 = {k: jnp.asarray(v, float) for k, v in g0.items()}
     free = free_masks(kind, g0, prob.mask)
     theta, signs = to_log(g0)
@@ -315,6 +347,8 @@ def tune(kind: str, prob: StepProblem, *, steps: int = 60, lr: float = 0.1, loss
             return jnp.where(tr.ok, step_loss(tr, prob, prob.p, loss), 1e3)
 
     opt = optax.adam(lr, b1=0.5)
+    if clip is not None:
+        opt = optax.chain(optax.clip_by_global_norm(clip), opt)
     state = opt.init(theta)
     vg = eqx.filter_jit(jax.value_and_grad(objective))
 
@@ -449,3 +483,68 @@ def track(kind: str, gains: dict, name: str, p: Params | None = None, n_out: int
     arrays = {"ts": np.asarray(ts), "q": np.asarray(q), "q_ref": np.asarray(qr),
               "p": np.asarray(p_act), "p_ref": np.asarray(p_ref), "u": np.asarray(tr.us)}
     return res, arrays
+
+
+# ---------------------------------------------------------------------------------------------
+# What any controller can reach: minimum-ISE voltage under the limit
+def ise_lower_bound(prob: StepProblem, *, joint: int = 2, dt: float = 2e-3, horizon: float = 1.0):
+    r"""The smallest ISE that *any* controller (feedback or open loop, knowing the plant
+    exactly) can reach on this step within the voltage limit.
+
+    The drive of ``joint`` on ``lagrange`` is linear (linear belts, constant gravity) up to the
+    voltage clip, and it decouples from the others for the vertical link, so with a
+    zero-order-hold voltage sequence u_k (step ``dt``) the link response is z = Φ·(u − u_hold)
+    with Φ the lower-triangular Toeplitz matrix of the exact discretization of
+    :func:`robotau_jax.controllers.drive_linearization`. Minimising Σ(q1 − z_k)²·dt subject
+    to −Umax ≤ u_k ≤ Umax is a bounded linear least-squares problem
+    (``scipy.optimize.lsq_linear``, BVLS), convex, so its optimum is global. The voltage
+    sequence found is then replayed open loop through the nonlinear simulation, and the
+    ISE/overshoot reported are those of that replay, with the same metrics as the controllers.
+    The optimisation runs over the first ``horizon`` seconds (the voltage is the hold voltage
+    after it): its discrete optimum, the ISE over [0, horizon] only, is a *lower* bound for the
+    ISE of any controller over the window; the replay over the whole window is an *achieved*
+    ISE. The two agree to a few 1e-4 relative when the optimum has settled within the horizon.
+    Returns a dict with both, the replay's metrics and the voltage sequence.
+    """
+    import scipy.linalg
+    import scipy.optimize
+
+    from robotau_jax.controllers import drive_linearization
+    from robotau_jax.simulate import SampledInput
+
+    t_end = min(horizon, float(prob.ts[-1]))
+    a, b = drive_linearization(prob.model, prob.p, prob.y0, prob.u_hold)[joint]
+    m = scipy.linalg.expm(np.block([[a, b], [np.zeros((1, 7))]]) * dt)
+    ad, bd = m[:6, :6], m[:6, 6:]
+    n = int(round(t_end / dt))
+    h = np.empty(n)
+    x = bd[:, 0].copy()
+    for k in range(n):
+        h[k] = x[2]
+        x = ad @ x
+    phi = np.zeros((n, n))
+    for i in range(n):
+        phi[i:, i] = h[:n - i]
+    delta = float(prob.q1[joint] - prob.q0[joint])
+    uh = float(prob.u_hold[joint])
+    um = float(voltage_limits(prob.p)[joint])
+    sq = math.sqrt(dt)
+    res = scipy.optimize.lsq_linear(phi * sq, np.full(n, delta) * sq, bounds=(-um - uh, um - uh),
+                                    method="bvls", tol=1e-14, max_iter=50_000)
+    # replay: the optimum over the first 80 % of the horizon (the last samples of a truncated
+    # problem are free to do anything: their effect falls after it), then the hold voltage
+    n_keep = int(0.8 * n)
+    u = np.tile(np.asarray(prob.u_hold), (n_keep + 1, 1))
+    u[:n_keep, joint] = res.x[:n_keep] + uh
+    ts_u = np.arange(n_keep + 1) * dt
+    inp = SampledInput(jnp.asarray(ts_u), jnp.asarray(u), hold="zoh")
+    tr = simulate(prob.model, prob.p, prob.y0, prob.ts, input=inp, max_steps=100_000)
+    y = outputs(prob.model_name, prob.p, tr.ys)
+    y = y - y[0] + prob.q0
+    mets = metrics.to_floats(metrics.step_metrics(prob.ts, y[:, joint], prob.q1[joint], tr.us[:, joint]))
+    discrete = float((np.sum((delta - phi @ res.x) ** 2) + 0.5 * delta**2) * dt)
+    return {"metrics": {k: mets[k] for k in metrics.METRIC_NAMES}, "lower_bound_ise": discrete,
+            "dt": dt, "horizon_s": t_end, "solver_status": int(res.status),
+            "saturated_fraction_first_50ms": float(np.mean(np.isclose(np.abs(u[: int(0.05 / dt), joint]), um))),
+            "replayed_s": n_keep * dt,
+            "u": u[:, joint]}

@@ -1,7 +1,8 @@
 r"""Controllers that run in the loop of :func:`robotau_jax.simulate.simulate`.
 
 Every controller is a :class:`~robotau_jax.simulate.Controller`: an immutable pytree of
-gains (so ``jax.grad`` can tune them) with ``__call__(t, y, x) -> (u, dx)``. It sees only what
+gains (so ``jax.grad`` can tune them) with ``__call__(t, y, x) -> (u, dx)``. Except where a
+class says otherwise (:class:`StateFeedback`, :class:`FullStateFeedback`) it sees only what
 the real arm measures: the motor encoders θ1j and their rates, converted to link units
 through the *nominal* total ratio ``N_j`` (θ1b = ib²·θ, θ1h = ih·r/rp3h, θ1v = iv·z/rp3v), so
 belt stretch is invisible to it, as on the machine.
@@ -11,9 +12,12 @@ Voltage limit: every controller saturates its output at ``±umax`` (default the 
 armature current never exceeds its rating: 30, 40.5, 51.94 V for base, r, z).
 
 Controllers: :class:`PID` (PD with ki = 0), :class:`StateFeedback` (the thesis's K1/K2 design,
-eqs. 96–103, reading (θ1, θ̇1, θ2) of each drive), :class:`CTC` (computed torque on the
-rigid-body model, eq. 76). Helpers: :func:`static_equilibrium` (rest state and hold voltage),
-:func:`thesis_state_gains` (eq. 98 by pole placement).
+eqs. 96–103, reading (θ1, θ̇1, θ2) of each drive), :class:`FullStateFeedback` (all six drive
+states, θ1, θ2, the link and their rates, plus integral action; it *also measures the link*,
+i.e. the carriage position and speed, as a linear scale would), :class:`CTC` (computed torque
+on the rigid-body model, eq. 76). Helpers: :func:`static_equilibrium` (rest state and hold
+voltage), :func:`thesis_state_gains` (eq. 98 by pole placement), :func:`lqr_drive_gains`
+(LQI design of the full-state gains on the linearization).
 """
 
 from __future__ import annotations
@@ -289,3 +293,164 @@ class CTC(Controller):
         tau = rigid_body.inverse_dynamics(p, q, qd, a) + m_drive * a + b_drive * qd
         u = link_force_to_voltage(p, tau, y[N_Q + jnp.array(MOTOR)])
         return jnp.clip(u, -self.umax, self.umax), jnp.zeros(0)
+
+
+# --------------------------------------------------------------------------------------------
+# Full-state feedback per drive (θ1, θ2, x and rates), LQR/LQI design
+# --------------------------------------------------------------------------------------------
+def full_drive_states(y, p: Params) -> Float[Array, "3 6"]:
+    r"""Per joint (rows b, h, v) the six drive states in *link units*:
+    (θ1/N1, θ2/N2, x, θ̇1/N1, θ̇2/N2, ẋ), N1 = :func:`motor_to_link_ratio`, N2 =
+    :func:`shaft_to_link_ratio`, x the link coordinate (θ, r, z). With unstretched belts the
+    three positions are equal, so their differences are the belt stretches."""
+    n1 = motor_to_link_ratio(p)
+    n2 = shaft_to_link_ratio(p)
+    motor, shaft, link = jnp.array(MOTOR), jnp.array(SHAFT), jnp.array((2, 5, 8))
+    return jnp.stack([y[motor] / n1, y[shaft] / n2, y[link],
+                      y[N_Q + motor] / n1, y[N_Q + shaft] / n2, y[N_Q + link]], axis=1)
+
+
+class FullStateFeedback(Controller):
+    r"""Full-state feedback with integral action, per drive, on all six drive states.
+
+    Measurements: the motor encoder (θ1, θ̇1), the intermediate shaft (θ2, θ̇2) *and the link
+    itself* (x, ẋ: the carriage position and speed for r and z, the arm angle for the base),
+    as a linear scale on the carriage (or the potentiometer the thesis mentions) and an encoder
+    on the arm would give. That is more than the real arm's motor encoders report: it is what
+    lets the controller damp the carriage-on-belt mode (≈30 rad/s, ζ ≈ 0.7) directly.
+
+    All states in link units (:func:`full_drive_states`); s_op the states at the operating
+    point (the hold equilibrium, belts sagged), s_ref(t) = s_op + (q_ref − q_op)·(1, 1, 1) for
+    the positions and q̇_ref·(1, 1, 1) for the rates (the belt sag is constant, so that is the
+    equilibrium at q_ref):
+
+        u_raw = u_ff − Σ_k K_jk·(s_jk − s_ref,jk) + w_j,    u = clip(u_raw, ±umax)
+        ẇ_j = ki_j·(x_ref,j − x_j) + kaw_j·(u_j − u_raw,j)       (w: integral term in volts)
+
+    with x_ref = x_op + q_ref − q_op (the link error measured from the sagged rest position).
+
+    ``K`` is 3×6 [V per link unit], ``ki`` [V/(link unit·s)]; ``ki = 0`` gives pure state
+    feedback. The gains come from :func:`lqr_drive_gains` (LQI on the linearization) and may be
+    tuned further by gradient descent (``identification/tune.py``).
+    """
+
+    k: Float[Array, "3 6"]
+    ki: Float[Array, "3"]
+    ref: Reference
+    s_op: Float[Array, "3 6"]
+    q_op: Float[Array, "3"]
+    u_ff: Float[Array, "3"]
+    umax: Float[Array, "3"]
+    kaw: Float[Array, "3"]
+    n1: Float[Array, "3"]
+    n2: Float[Array, "3"]
+
+    def __init__(self, p: Params, ref: Reference, k, ki, *, y_op, q_op, u_ff=None, umax=None,
+                 kaw=None):
+        self.k = jnp.broadcast_to(jnp.asarray(k, float), (3, 6))
+        self.ki = jnp.broadcast_to(jnp.asarray(ki, float), (3,))
+        self.ref = ref
+        self.s_op = full_drive_states(jnp.asarray(y_op, float), p)
+        self.q_op = jnp.asarray(q_op, float)
+        self.u_ff = jnp.zeros(3) if u_ff is None else jnp.broadcast_to(jnp.asarray(u_ff, float), (3,))
+        self.umax = voltage_limits(p) if umax is None else jnp.broadcast_to(jnp.asarray(umax, float), (3,))
+        self.kaw = jnp.full(3, 20.0) if kaw is None else jnp.broadcast_to(jnp.asarray(kaw, float), (3,))
+        self.n1 = motor_to_link_ratio(p)
+        self.n2 = shaft_to_link_ratio(p)
+
+    def init_state(self):
+        return jnp.zeros(3)
+
+    def __call__(self, t, y, w):
+        q_ref, qd_ref, _ = self.ref(t)
+        motor, shaft, link = jnp.array(MOTOR), jnp.array(SHAFT), jnp.array((2, 5, 8))
+        s = jnp.stack([y[motor] / self.n1, y[shaft] / self.n2, y[link],
+                       y[N_Q + motor] / self.n1, y[N_Q + shaft] / self.n2, y[N_Q + link]], axis=1)
+        dq = (q_ref - self.q_op)[:, None]
+        s_ref = self.s_op + jnp.concatenate([jnp.broadcast_to(dq, (3, 3)),
+                                             jnp.broadcast_to(qd_ref[:, None], (3, 3))], axis=1)
+        u_raw = self.u_ff - jnp.sum(self.k * (s - s_ref), axis=1) + w
+        u = jnp.clip(u_raw, -self.umax, self.umax)
+        dw = self.ki * (s_ref[:, 2] - s[:, 2]) + self.kaw * (u - u_raw)
+        return u, dw
+
+
+def drive_linearization(model, p: Params, y_op, u_op):
+    r"""Per joint the 6×6 A and 6×1 B of the drive (θ1, θ2, x, rates) in link units
+    (:func:`full_drive_states`), from :func:`robotau_jax.linearize.linearize` at (y_op, u_op)
+    and :func:`~robotau_jax.linearize.joint_block`. NumPy, outside jit."""
+    import numpy as np
+
+    from .linearize import joint_block, linearize
+
+    A, B = linearize(model, p, jnp.asarray(y_op, float), jnp.asarray(u_op, float))
+    n1 = np.asarray(motor_to_link_ratio(p))
+    n2 = np.asarray(shaft_to_link_ratio(p))
+    out = []
+    for k, j in enumerate(("base", "horizontal", "vertical")):
+        a, b = joint_block(A, B, j)
+        tm = np.diag(1.0 / np.array([n1[k], n2[k], 1.0, n1[k], n2[k], 1.0]))
+        out.append((tm @ a @ np.linalg.inv(tm), tm @ b))
+    return out
+
+
+def lqi_augment(a, b):
+    """[[A, 0], [−C, 0]] and [B; 0] with C picking the link position x (state 2): the integral
+    state is ∫(x_ref − x) dt."""
+    import numpy as np
+
+    aa = np.zeros((7, 7))
+    aa[:6, :6] = a
+    aa[6, 2] = -1.0
+    return aa, np.vstack([b, np.zeros((1, 1))])
+
+
+LQR_DEFAULT_WEIGHTS = {
+    # Bryson-style: Q_ii = w_i / (allowed deviation)², R = 1 / (voltage headroom)²
+    "dx": 1e-3,      # link position allowed deviation [link units]: the 1 mm step
+    "dv": 0.05,      # link speed scale [link units/s]: ≈ the no-load speed at the limit
+    "ti": 0.05,      # integral time scale [s]: ∫e over 50 ms
+    "w_belt": 1e-2,  # weight on motor/shaft positions relative to the link's
+    "du": 37.0,      # voltage headroom above the hold voltage [V]
+}
+
+
+def lqr_weights(p: Params, joint: int, w: dict | None = None):
+    """Q (7×7, augmented with the integral state) and R (1×1) of the LQI design, in link
+    units. Only the link position x, link speed ẋ and ∫e are weighted strongly; the motor and
+    shaft positions get ``w_belt`` times the link's weight (they must follow the link), the motor
+    and shaft speeds nothing (the belts are stiff; penalising their speed only slows the
+    drive)."""
+    import numpy as np
+
+    w = {**LQR_DEFAULT_WEIGHTS, **(w or {})}
+    unit = 1.0 if joint > 0 else 0.02 / 1e-3          # base: the 0.02 rad step ~ the 1 mm step
+    dx, dv = w["dx"] * unit, w["dv"] * unit
+    q = np.diag([w["w_belt"] / dx**2, w["w_belt"] / dx**2, 1.0 / dx**2, 0.0, 0.0, 1.0 / dv**2,
+                 1.0 / (dx * w["ti"]) ** 2])
+    r = np.array([[1.0 / w["du"] ** 2]])
+    return q, r
+
+
+def lqr_drive_gains(model, p: Params, y_op, u_op, weights: dict | None = None, *,
+                    integral: bool = True):
+    r"""LQI gains per drive on the linearization at the operating point:
+    ``scipy.linalg.solve_continuous_are`` on the augmented (x, ∫e) system with Q/R of
+    :func:`lqr_weights`. Returns ``{"k": (3, 6), "ki": (3,)}`` for :class:`FullStateFeedback`
+    (``ki = 0`` and plain LQR when ``integral=False``) and the closed-loop poles per joint."""
+    import numpy as np
+    import scipy.linalg
+
+    ks, kis, cl = [], [], []
+    for j, (a, b) in enumerate(drive_linearization(model, p, y_op, u_op)):
+        q, r = lqr_weights(p, j, weights)
+        if integral:
+            aa, bb = lqi_augment(a, b)
+        else:
+            aa, bb, q = a, b, q[:6, :6]
+        P = scipy.linalg.solve_continuous_are(aa, bb, q, r)
+        K = np.linalg.solve(r, bb.T @ P)
+        ks.append(K[0, :6])
+        kis.append(-K[0, 6] if integral else 0.0)
+        cl.append(np.linalg.eigvals(aa - bb @ K))
+    return {"k": jnp.asarray(np.stack(ks)), "ki": jnp.asarray(np.array(kis))}, cl

@@ -142,3 +142,51 @@ def test_few_adam_steps_reduce_loss(short_problem):
 
     _, hist = T.tune("pid", short_problem, steps=4, lr=0.05)
     assert min(hist[1:]) < hist[0]
+
+
+# --- full-state feedback (θ1, θ2, link and rates per drive), LQI-initialised -----------------
+def test_full_state_lqi_stable_and_tracks_step(short_problem):
+    from identification import tune as T
+    from robotau_jax.controllers import FullStateFeedback, drive_linearization, lqr_drive_gains
+
+    prob = short_problem
+    g, cl = lqr_drive_gains(prob.model, prob.p, prob.y0, prob.u_hold, T.FSF_WEIGHTS)
+    assert g["k"].shape == (3, 6) and g["ki"].shape == (3,)
+    for poles in cl:                       # LQI closed loop on each drive's linearization
+        assert np.max(poles.real) < -0.1
+    # the linearization in link units: at rest the three positions move together (DC gain)
+    a, b = drive_linearization(prob.model, prob.p, prob.y0, prob.u_hold)[2]
+    assert a.shape == (6, 6) and b.shape == (6, 1)
+    # at the operating point with zero error: hold voltage, no integral action
+    ctrl = FullStateFeedback(prob.p, T.StepReference(prob.q0, prob.q0, 0.0), g["k"], g["ki"],
+                             y_op=prob.y0, q_op=prob.q0, u_ff=prob.u_hold)
+    u, dw = ctrl(0.0, prob.y0, ctrl.init_state())
+    np.testing.assert_allclose(np.asarray(u), np.asarray(prob.u_hold), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(dw), 0.0, atol=1e-9)
+    # closed loop on the nonlinear plant: the 1 mm step within 0.5 s, little overshoot
+    m = T.evaluate("fsf", g, prob)["vertical"]
+    assert m["overshoot_pct"] < 5.0
+    assert m["steady_state_error"] < 2e-5
+    assert m["peak_voltage"] <= float(prob.p.Umaxv) + 1e-9
+    # close to, and never below, what any controller within the voltage limit can do
+    lb = T.ise_lower_bound(prob, dt=2e-3, horizon=0.3)
+    assert 0 < lb["lower_bound_ise"] < m["ise"] < 1.3 * lb["lower_bound_ise"]
+
+
+def test_full_state_gradient_matches_finite_difference(short_problem):
+    from identification import tune as T
+
+    prob = short_problem
+    g0 = T.fsf_initial_gains(prob)
+
+    def f(logk):                                 # log-scale of the carriage-position gain
+        g = dict(g0)
+        g["k"] = g0["k"].at[2, 2].multiply(jnp.exp(logk))
+        return T.step_loss(T.run_step("fsf", g, prob), prob, prob.p)
+
+    grad = eqx.filter_jit(jax.grad(f))(0.0)
+    fj = eqx.filter_jit(f)
+    h = 1e-4
+    fd = (fj(h) - fj(-h)) / (2 * h)
+    assert abs(float(grad)) > 1e-6
+    assert float(grad) == pytest.approx(float(fd), rel=2e-3)

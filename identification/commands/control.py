@@ -23,7 +23,10 @@ def register(subparsers, parent) -> None:
         "tune", parents=[parent],
         help="tune a controller by gradient descent (optax) through the diffrax simulation")
     st.add_argument("--joint", default="vertical", choices=["vertical", "horizontal", "base", "all"])
-    st.add_argument("--controller", default="pid", choices=["pid", "state", "ctc"])
+    st.add_argument("--controller", default="pid", choices=["pid", "state", "fsf", "ctc"],
+                    help="pid; state: the thesis's reduced-state feedback (θ1, θ̇1, θ2); fsf: "
+                         "full-state feedback per drive (θ1, θ2, link and rates, link measured), "
+                         "LQI-initialised; ctc: computed torque")
     st.add_argument("--model", default="lagrange", choices=["lagrange", "thesis"])
     st.add_argument("--preset", default="thesis_tables")
     st.add_argument("--robust", type=int, default=0, metavar="N",
@@ -31,6 +34,8 @@ def register(subparsers, parent) -> None:
     st.add_argument("--spread", type=float, default=0.3)
     st.add_argument("--steps", type=int, default=40, help="Adam iterations")
     st.add_argument("--lr", type=float, default=0.05, help="Adam learning rate (log-gains)")
+    st.add_argument("--clip", type=float, default=None,
+                    help="clip the gradient's global norm before Adam (optax.clip_by_global_norm)")
     st.add_argument("--loss", default="ise", choices=["ise", "itae"])
     st.add_argument("--step", type=float, nargs=3, default=None, metavar=("DTHETA", "DR", "DZ"),
                     help="step sizes [rad, m, m] (default 0.02 rad, 1 mm, 1 mm)")
@@ -42,7 +47,7 @@ def register(subparsers, parent) -> None:
         "track", parents=[parent],
         help="track the thesis's line (Apêndice E) or arc (Apêndice F) with a controller, lagrange model")
     tr.add_argument("--path", default="line", choices=["line", "arc"])
-    tr.add_argument("--controller", default="pid", choices=["pid", "state", "ctc"])
+    tr.add_argument("--controller", default="pid", choices=["pid", "state", "fsf", "ctc"])
     tr.add_argument("--gains", default=None,
                     help="JSON from `robotau tune --out` (its 'gains'); default: the classical design")
     tr.add_argument("--plot", default=None, help="write a PNG of joint and Cartesian tracking")
@@ -136,7 +141,7 @@ def cmd_tune(args):
         raise CLIError("--spread must be in [0, 1)")
     prob = T.make_problem(args.model, args.joint, args.preset, args.step)
     result = compare(args.controller, prob, steps=args.steps, lr=args.lr, loss=args.loss,
-                     robust=args.robust, spread=args.spread, seed=args.seed)
+                     robust=args.robust, spread=args.spread, seed=args.seed, clip=args.clip)
     if args.out:
         atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
     lines = [f"{args.controller} on {args.model}, joint {args.joint}: {result['baseline_design']}"]
@@ -149,7 +154,7 @@ def cmd_tune(args):
     return 0
 
 
-def compare(kind, prob, *, steps=40, lr=0.05, loss="ise", robust=0, spread=0.3, seed=0):
+def compare(kind, prob, *, steps=40, lr=0.05, loss="ise", robust=0, spread=0.3, seed=0, clip=None):
     """Baseline (thesis design, or classical PID where the thesis design fails or does not
     exist) and the tuned controller on the same plant and step."""
     from identification import tune as T
@@ -157,7 +162,7 @@ def compare(kind, prob, *, steps=40, lr=0.05, loss="ise", robust=0, spread=0.3, 
     baseline_kind, baseline_gains, note = baseline_for(prob)
     base = T.evaluate(baseline_kind, baseline_gains, prob)
     gains, hist = T.tune(kind, prob, steps=steps, lr=lr, loss=loss, robust=robust, spread=spread,
-                         seed=seed)
+                         seed=seed, clip=clip)
     tuned = T.evaluate(kind, gains, prob)
     out = {"baseline": base, "tuned": tuned, "gains": T.gains_json(gains),
            "baseline_design": note, "controller": kind, "model": prob.model_name,
@@ -167,6 +172,9 @@ def compare(kind, prob, *, steps=40, lr=0.05, loss="ise", robust=0, spread=0.3, 
                     "steps": steps}}
     if robust:
         out["robust"] = {"n": robust, "spread": spread,
+                         "note": "evaluated on the N plants tuned on (seed) and on N held-out "
+                                 "plants (seed + 1)",
+                         "tuned_train_plants": T.evaluate_batch(kind, gains, prob, robust, spread, seed),
                          "tuned": T.evaluate_batch(kind, gains, prob, robust, spread, seed + 1),
                          "baseline": T.evaluate_batch(baseline_kind, baseline_gains, prob, robust,
                                                       spread, seed + 1)}
