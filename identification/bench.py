@@ -6,7 +6,7 @@ The full ``lagrange`` model (18 states) under the PID of ``identification.sweep`
 states, gains ``PID_KP/KI/KD``, gravity feedforward) tracking the out-and-back reference
 ``q(t) = q0 + Δ·(1 − cos(2πt/16))/2`` from ``q0 = (π/2, 0.5 m, 0.5 m)`` with
 ``Δ = (0.3 rad, 0.05 m, 0.05 m)`` for 16 s, started at the static equilibrium under gravity
-(:func:`identification.sweep.held_state`), saved at 100 Hz (1601 samples). The ``batch``
+(:func:`robotau_jax.controllers.static_equilibrium`), saved at 100 Hz (1601 samples). The ``batch``
 parameter sets are log-uniform draws in [×0.5, ×2] of nominal of every belt stiffness and
 damping (KT1j, KT2j, cmj, c1j, c2j, c3j; 18 parameters), the unknowns engineers sweep.
 
@@ -39,11 +39,18 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec
 
+from robotau_jax.controllers import static_equilibrium
+from robotau_jax.models import Lagrange
 from robotau_jax.models.layout import LINK
 from robotau_jax.params import Params, preset
 from robotau_jax.simulate import simulate
 
 from . import sweep as S
+
+
+def _held(p: Params):
+    """The benchmark's start: the lagrange model at rest, holding TRACK_Q0 against gravity."""
+    return static_equilibrium(Lagrange(), p, S.TRACK_Q0)[0]
 
 SWEPT = tuple(f"{n}{j}" for n in ("KT1", "KT2", "cm", "c1", "c2", "c3") for j in "bhv")
 RTOL, ATOL = 1e-6, 1e-8
@@ -76,7 +83,7 @@ def solve_batch(model, batched: Params, ts, *, rtol=RTOL, atol=ATOL, max_steps=5
     """
     ts = jnp.asarray(ts, float)
     ctrl = jax.vmap(S.tracking_controller)(batched)
-    y0 = jax.vmap(lambda p: S.held_state(p, S.TRACK_Q0))(batched)
+    y0 = jax.vmap(lambda p: static_equilibrium(model, p, S.TRACK_Q0)[0])(batched)
     b = y0.shape[0]
 
     def field(t, s, args):
@@ -122,7 +129,7 @@ def tracking_loss_fn(model, ts, *, adjoint=None, max_steps=50_000):
 
     def loss(p: Params):
         ctrl = S.tracking_controller(p)
-        tr = simulate(model, p, S.held_state(p, S.TRACK_Q0), ts, controller=ctrl, throw=False,
+        tr = simulate(model, p, static_equilibrium(model, p, S.TRACK_Q0)[0], ts, controller=ctrl, throw=False,
                       adjoint=adjoint, max_steps=max_steps, rtol=RTOL, atol=ATOL)
         qref = jax.vmap(lambda t: ctrl.ref(t)[0])(ts)
         return jnp.mean((tr.ys[:, jnp.array(LINK)] - qref) ** 2)
@@ -222,7 +229,7 @@ def scipy_solve(p: Params, ts: np.ndarray, method: str, rtol=RTOL, atol=ATOL):
     from scipy.integrate import solve_ivp
 
     P = numpy_params(p)
-    y0 = np.concatenate([np.asarray(S.held_state(p, S.TRACK_Q0)), np.zeros(3)])
+    y0 = np.concatenate([np.asarray(_held(p)), np.zeros(3)])
     sol = solve_ivp(numpy_rhs, (ts[0], ts[-1]), y0, method=method, t_eval=ts, args=(P,),
                     rtol=rtol, atol=atol)
     if not sol.success:
@@ -241,7 +248,7 @@ def rhs_check(model, p: Params, n: int = 20, seed: int = 1) -> float:
         u, dx = ctrl(t, y, x)
         return jnp.concatenate([model(p, y, u), dx])
 
-    y0 = np.asarray(S.held_state(p, S.TRACK_Q0))
+    y0 = np.asarray(_held(p))
     worst = 0.0
     for _ in range(n):
         t = rng.uniform(0, S.TRACK_T)
@@ -360,7 +367,7 @@ def run(batch: int = 256, *, scipy_subset: int = 16, seed: int = 0, model=None,
     for k in range(min(2, subset)):
         p = members[k]
         P = numpy_params(p)
-        y0 = np.concatenate([np.asarray(S.held_state(p, S.TRACK_Q0)), np.zeros(3)])
+        y0 = np.concatenate([np.asarray(_held(p)), np.zeros(3)])
         ref = solve_ivp(numpy_rhs, (ts[0], ts[-1]), y0, method="DOP853", t_eval=ts, args=(P,),
                         rtol=1e-10, atol=1e-12).y[list(LINK)].T
         acc["diffrax"] = max(acc["diffrax"], float(np.max(np.abs(links[k] - ref))))

@@ -22,9 +22,10 @@ lists every host's devices, every process builds the same parameter table (grids
 deterministic and random draws are seeded), each feeds only its addressable shards
 (:func:`jax.make_array_from_callback`) and the results are gathered to every process.
 
-Step-response and tracking metrics are implemented here (``robotau_jax.metrics`` did not exist
-when this was written); they follow the names of the control issue: ``ise``, ``overshoot_pct``,
-``settling_time_s``, ``steady_state_error``, ``peak_voltage``.
+Step responses are scored with the control issue's metrics (``robotau_jax.metrics``: ``ise``,
+``overshoot_pct``, ``settling_time_s``, ``steady_state_error``, ``peak_voltage``); every run
+starts from the plant's static equilibrium under gravity
+(``robotau_jax.controllers.static_equilibrium``).
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from robotau_jax.controllers import PID, motor_to_link_ratio
+from robotau_jax import metrics
+from robotau_jax.controllers import PID, hold_voltage, motor_to_link_ratio, static_equilibrium
 from robotau_jax.models.layout import LINK, MOTOR, N_Q
 from robotau_jax.params import PARAM_NAMES, Params
 from robotau_jax.references import Reference, StepReference
@@ -242,28 +244,10 @@ def progress_bar(label: str = "sweep", stream=None, width: int = 30):
 
 
 # --- metrics --------------------------------------------------------------------------------
-def step_metrics(ts, y, target, y_start, u, band: float = 0.02) -> dict:
-    r"""Step-response metrics of one response ``y(ts)`` towards ``target`` from ``y_start``.
-
-    ``ise = ∫(target − y)² dt`` (trapezoid); ``overshoot_pct`` = 100·max(0, peak past the
-    target)/|Δ| with Δ = target − y_start; ``settling_time_s`` = first time after which
-    |y − target| ≤ band·|Δ| for good (``inf`` if the last sample is outside the band);
-    ``steady_state_error = target − y(t_end)``; ``peak_voltage = max |u|`` over joints and time.
-    """
-    e = target - y
-    ise = jnp.trapezoid(e**2, ts)
-    delta = target - y_start
-    sgn = jnp.where(delta >= 0, 1.0, -1.0)
-    mag = jnp.abs(delta)
-    over = jnp.max(sgn * (y - target))
-    overshoot = 100.0 * jnp.maximum(over, 0.0) / jnp.where(mag > 0, mag, 1.0)
-    outside = jnp.abs(e) > band * mag
-    last_out = jnp.max(jnp.where(outside, jnp.arange(ts.shape[0]), -1))
-    settle = jnp.where(last_out < 0, ts[0],
-                       jnp.where(last_out >= ts.shape[0] - 1, jnp.inf,
-                                 ts[jnp.minimum(last_out + 1, ts.shape[0] - 1)]))
-    return {"ise": ise, "overshoot_pct": overshoot, "settling_time_s": settle - ts[0],
-            "steady_state_error": e[-1], "peak_voltage": jnp.max(jnp.abs(u))}
+def _step_metrics(ts, y, target, u) -> dict:
+    """The control issue's five step metrics (``robotau_jax.metrics``), as sweep columns."""
+    m = metrics.step_metrics(ts, y, target, u)
+    return {k: m[k] for k in metrics.METRIC_NAMES}
 
 
 def _mark(metrics: dict, traj) -> dict:
@@ -299,36 +283,11 @@ PID_KI = (500.0, 5000.0, 20000.0)
 PID_KD = (50.0, 500.0, 500.0)
 
 
-def gravity_feedforward(p: Params):
-    """Voltage holding the z carriage at rest: Ra·m2·g·rp3v/(iv·Kt) (≈ 14.6 V nominal)."""
-    return jnp.stack([0.0 * p.g, 0.0 * p.g, p.Rav * p.m2 * p.g * p.rp3v / (p.iv * p.Ktv)])
-
-
-def held_state(p: Params, link) -> jnp.ndarray:
-    r"""Static equilibrium under gravity with the motor encoders reading ``link``.
-
-    The controller sees only the motor encoders, so holding the encoders at z₀ the carriage
-    hangs lower by the belt stretch s = m2·g/KT2v + m2·g·rp3v²/KT1v (≈ 1 cm nominal). θ and r
-    carry no static load (belts unstretched). The motor torque balancing it is
-    :func:`gravity_feedforward`.
-    """
-    th, r, z_enc = (jnp.asarray(v, float) for v in link)
-    w = p.m2 * p.g
-    e2 = w / p.KT2v                    # rp3v·θ2v − z
-    e1 = -w * p.rp3v / p.KT1v          # θ2v − θ1v/iv
-    z = z_enc - e2 + p.rp3v * e1
-    th2v = (z + e2) / p.rp3v
-    th1v = p.iv * (th2v - e1)
-    q = jnp.stack([p.ib**2 * th, p.ib * th, th, p.ih * r / p.rp3h, r / p.rp3h, r,
-                   th1v, th2v, z])
-    return jnp.concatenate([q, jnp.zeros(N_Q)])
-
-
 def tracking_controller(p: Params, kp=PID_KP, ki=PID_KI, kd=PID_KD, q0=TRACK_Q0, dq=TRACK_DQ,
                         period=TRACK_T) -> PID:
     ref = CosineReference(jnp.asarray(q0, float), jnp.asarray(dq, float), float(period))
     return PID(p, ref, jnp.asarray(kp, float), jnp.asarray(ki, float), jnp.asarray(kd, float),
-               u_ff=gravity_feedforward(p))
+               u_ff=hold_voltage(p, q0))
 
 
 def tracking_member(model, ts, *, kp=PID_KP, ki=PID_KI, kd=PID_KD, q0=TRACK_Q0, dq=TRACK_DQ,
@@ -339,7 +298,7 @@ def tracking_member(model, ts, *, kp=PID_KP, ki=PID_KI, kd=PID_KD, q0=TRACK_Q0, 
 
     def fn(p: Params) -> dict:
         ctrl = tracking_controller(p, kp, ki, kd, q0, dq, period)
-        y0 = held_state(p, q0)
+        y0 = static_equilibrium(model, p, q0)[0]
         tr = simulate(model, p, y0, ts, controller=ctrl, throw=False, max_steps=max_steps,
                       rtol=rtol, atol=atol)
         qref = jax.vmap(lambda t: ctrl.ref(t)[0])(ts)
@@ -356,7 +315,7 @@ def tracking_member(model, ts, *, kp=PID_KP, ki=PID_KI, kd=PID_KD, q0=TRACK_Q0, 
 
 def pid_step_member(model, ts, joint: str, delta: float, *, kp=PID_KP, ki=PID_KI, kd=PID_KD,
                     q0=TRACK_Q0, max_steps: int = 50_000, rtol=1e-6, atol=1e-8):
-    """Closed-loop position step of ``delta`` (rad or m) on one joint: :func:`step_metrics`."""
+    """Closed-loop position step of ``delta`` (rad or m) on one joint: the step metrics of ``robotau_jax.metrics``."""
     k = joint_index(joint)
     ts = jnp.asarray(ts, float)
     q0a = jnp.asarray(q0, float)
@@ -365,13 +324,13 @@ def pid_step_member(model, ts, joint: str, delta: float, *, kp=PID_KP, ki=PID_KI
     def fn(p: Params) -> dict:
         ref = StepReference(q0a, q1, 0.0)
         ctrl = PID(p, ref, jnp.asarray(kp, float), jnp.asarray(ki, float),
-                   jnp.asarray(kd, float), u_ff=gravity_feedforward(p))
-        y0 = held_state(p, q0)
+                   jnp.asarray(kd, float), u_ff=hold_voltage(p, q0))
+        y0 = static_equilibrium(model, p, q0)[0]
         tr = simulate(model, p, y0, ts, controller=ctrl, throw=False, max_steps=max_steps,
                       rtol=rtol, atol=atol)
         # the controlled quantity: the encoder-measured link position (belt sag is static)
         y = tr.ys[:, MOTOR[k]] / motor_to_link_ratio(p)[k]
-        return _mark(step_metrics(ts, y, q1[k], q0a[k], tr.us), tr)
+        return _mark(_step_metrics(ts, y, q1[k], tr.us), tr)
 
     return fn
 
@@ -387,11 +346,12 @@ def voltage_step_member(model, ts, joint: str, volts: float, *, q0=TRACK_Q0,
     ts = jnp.asarray(ts, float)
 
     def fn(p: Params) -> dict:
-        u = gravity_feedforward(p).at[k].add(volts)
-        tr = simulate(model, p, held_state(p, q0), ts, input=ConstantInput(u), throw=False,
+        y0, u_hold = static_equilibrium(model, p, q0)
+        u = u_hold.at[k].add(volts)
+        tr = simulate(model, p, y0, ts, input=ConstantInput(u), throw=False,
                       max_steps=max_steps, rtol=rtol, atol=atol)
         v = tr.ys[:, N_Q + LINK[k]]
-        m = step_metrics(ts, v, v[-1], 0.0 * v[0], tr.us)
+        m = _step_metrics(ts, v, v[-1], tr.us)
         m["final_speed"] = v[-1]
         return _mark(m, tr)
 
@@ -407,7 +367,7 @@ def input_member(model, ts, us, measured=None, *, q0=TRACK_Q0, max_steps: int = 
     meas = None if measured is None else jnp.asarray(measured, float)
 
     def fn(p: Params) -> dict:
-        tr = simulate(model, p, held_state(p, q0), ts, input=SampledInput(ts, us, hold=hold),
+        tr = simulate(model, p, static_equilibrium(model, p, q0)[0], ts, input=SampledInput(ts, us, hold=hold),
                       throw=False, max_steps=max_steps, rtol=rtol, atol=atol)
         link = tr.ys[:, jnp.array(LINK)]
         m = {}
@@ -423,7 +383,7 @@ def input_member(model, ts, us, measured=None, *, q0=TRACK_Q0, max_steps: int = 
 
 
 __all__ = ["BATCH_AXIS", "CosineReference", "ParamSpec", "batch_size", "batched_function",
-           "evaluate", "grid", "gravity_feedforward", "held_state", "input_member", "make_mesh",
+           "evaluate", "grid", "input_member", "make_mesh",
            "member", "parse_param", "pid_step_member", "progress_bar", "random_samples",
-           "stack_params", "step_metrics", "take", "tracking_controller", "tracking_member",
+           "stack_params", "take", "tracking_controller", "tracking_member",
            "voltage_step_member"]
