@@ -134,7 +134,8 @@ def test_workspace(capsys, tmp_path):
 
 
 def test_demo(capsys, tmp_path):
-    rc, d = run(capsys, "demo", "--out", str(tmp_path / "demo"))
+    # the identification step is exercised by tests/test_identification.py
+    rc, d = run(capsys, "demo", "--out", str(tmp_path / "demo"), "--only", "workspace,line,arc")
     assert rc == 0 and list(d["steps"]) == ["workspace", "line", "arc"]
     for f in ("workspace.png", "line.csv", "line.png", "arc.csv", "arc.png"):
         assert (tmp_path / "demo" / f).stat().st_size > 0

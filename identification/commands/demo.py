@@ -9,6 +9,7 @@ append to ``STEPS``.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Callable, NamedTuple
 
@@ -46,10 +47,21 @@ def _reference(kind: str) -> Callable[[Path, dict], dict]:
     return run
 
 
+def _identify(outdir: Path, ctx: dict) -> dict:
+    """The main job: identify the unknown stiffness, damping and inertia groups of the shipped
+    (synthetic, labelled) recording ``data/robotau_synthetic_01.csv`` and compare with its truth."""
+    from identification.identify import demo
+
+    res = demo(outdir, quick=True)
+    res["files"] = [Path(res["result"]).name, Path(res["plot"]).name]
+    return res
+
+
 STEPS: list[Step] = [
     Step("workspace", _workspace),
     Step("line", _reference("line")),
     Step("arc", _reference("arc")),
+    Step("identify", _identify),
 ]
 
 
@@ -61,8 +73,15 @@ def _demo(args) -> int:
         raise CLIError(f"--out {outdir} exists and is not a directory")
     outdir.mkdir(parents=True, exist_ok=True)
     ctx: dict = {"params": preset()}
+    names = [st.name for st in STEPS]
+    chosen = names if not args.only else [n.strip() for n in args.only.split(",") if n.strip()]
+    unknown = [n for n in chosen if n not in names]
+    if unknown:
+        raise CLIError(f"--only: unknown step(s) {unknown}; steps: {', '.join(names)}")
+    steps = [st for st in STEPS if st.name in chosen]
     results = {}
-    for step in STEPS:
+    for k, step in enumerate(steps, 1):
+        print(f"robotau demo: [{k}/{len(steps)}] {step.name} ...", file=sys.stderr, flush=True)
         results[step.name] = step.run(outdir, ctx)
     lines = [f"robotau demo: wrote into {outdir}/"]
     for name, res in results.items():
@@ -75,7 +94,10 @@ def register(subparsers, parent) -> None:
     sp = subparsers.add_parser(
         "demo", parents=[parent], help="run the showcase steps and write their files",
         description="Write the workspace figure and the thesis's line and arc references "
-                    "(CSV + figure) into one folder, and print a summary.")
+                    "(CSV + figure), then identify the shipped synthetic recording "
+                    "(result JSON + figure), all into one folder, and print a summary.")
     sp.add_argument("--out", default="robotau_demo", metavar="DIR",
                     help="output folder (default ./robotau_demo)")
+    sp.add_argument("--only", metavar="STEP[,STEP]",
+                    help="run only these steps (workspace, line, arc, identify)")
     sp.set_defaults(func=_demo)
