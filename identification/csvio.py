@@ -42,7 +42,12 @@ def read_table(path: str | os.PathLike, required: Sequence[str] = ("t",),
         raise DataError(f"{path}: duplicate column(s) {dup}")
     missing = [c for c in required if c not in header]
     if missing:
-        raise DataError(f"{path}: missing column(s) {missing}; found {header}")
+        hint = ""
+        if not allow_other:
+            extra = [c for c in header if c not in required and c not in optional]
+            if extra:
+                hint = f" (unknown column(s) {extra}: misnamed?)"
+        raise DataError(f"{path}: missing column(s) {missing}{hint}; found {header}")
     if not allow_other:
         extra = [c for c in header if c not in required and c not in optional]
         if extra:

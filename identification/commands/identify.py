@@ -1,0 +1,135 @@
+"""``robotau record``, ``robotau identify``, ``robotau validate``: recordings and identification."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from identification.cli import CLIError, emit
+
+
+def register(subparsers, parent):
+    p = subparsers.add_parser(
+        "record", parents=[parent],
+        help="make a realistic synthetic closed-loop recording (CSV + JSON sidecar) with our simulator",
+        description="Closed-loop PID on every joint tracking an exciting Fourier-series trajectory "
+                    "(chosen among --candidates for the condition number of the sensitivity of the "
+                    "24 base parameters), encoder quantization, voltage noise, saturation. "
+                    "The output is labelled synthetic.")
+    p.add_argument("--params", required=True, help="true parameters, JSON {name: value} over --preset")
+    p.add_argument("--preset", default="thesis_tables")
+    p.add_argument("--out", required=True, help="REC.csv (the sidecar REC.json is written next to it)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=6.0, help="seconds (default 6)")
+    p.add_argument("--rate", type=float, default=200.0, help="sample rate [Hz] (default 200)")
+    p.add_argument("--candidates", type=int, default=6, help="random trajectories to choose from")
+    p.add_argument("--voltage-noise", type=float, default=0.05, help="std of the logged voltages [V]")
+    p.set_defaults(func=cmd_record)
+
+    p = subparsers.add_parser(
+        "identify", parents=[parent],
+        help="identify drive parameters from a recording (output error, DIDIM closed loop, LM)",
+        description="Output-error identification through the differentiable closed-loop simulation "
+                    "(the recorded controller in the loop, references from the CSV). Parameters in "
+                    "log space; optimistix Levenberg-Marquardt (default) or optax Adam; vmapped "
+                    "multi-start; checkpoint every iteration (--resume).")
+    p.add_argument("recording", help="REC.csv with its sidecar REC.json")
+    p.add_argument("--estimate", default="unknown",
+                   help="'unknown' (the 24 base parameters of the thesis's unknowns) or names, comma "
+                        "separated; A+B estimates a sum")
+    p.add_argument("--model", default="lagrange", help="dynamic model (lagrange)")
+    p.add_argument("--init", default=None, help="initial guess, JSON {name: value} (default: --preset)")
+    p.add_argument("--preset", default="thesis_tables")
+    p.add_argument("--out", required=True, help="RESULT.json (written atomically)")
+    p.add_argument("--plot", default=None, help="FIG.png: measured vs simulated, residuals, convergence, correlation")
+    p.add_argument("--resume", action="store_true", help="continue from RESULT.json.ckpt.npz")
+    p.add_argument("--starts", type=int, default=4, help="multi-start: starts perturbed from the guess")
+    p.add_argument("--spread", type=float, default=1.5, help="perturbation factor of the extra starts")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--optimizer", choices=("lm", "optax"), default="lm")
+    p.add_argument("--max-iter", type=int, default=60)
+    p.add_argument("--lr", type=float, default=0.05, help="optax learning rate (log space)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_identify)
+
+    p = subparsers.add_parser(
+        "validate", parents=[parent],
+        help="simulate a recording with identified parameters; relative errors per signal")
+    p.add_argument("recording")
+    p.add_argument("--params", required=True, help="RESULT.json of identify, or {name: value}")
+    p.add_argument("--preset", default="thesis_tables")
+    p.add_argument("--model", default="lagrange")
+    p.add_argument("--plot", default=None)
+    p.set_defaults(func=cmd_validate)
+
+
+def _check_out(out: str, inputs) -> None:
+    for q in inputs:
+        if q is not None and Path(q).exists() and Path(out).resolve() == Path(q).resolve():
+            raise CLIError(f"{out}: refusing to overwrite an input file")
+
+
+def cmd_record(args):
+    from robotau_jax.params import load_params
+
+    from identification.recording import RecordOptions, save_recording, sidecar_path, synthesize
+
+    _check_out(args.out, [args.params])
+    if Path(args.out).suffix.lower() != ".csv":
+        raise CLIError(f"--out {args.out}: expected a .csv path (the sidecar gets the same stem, .json)")
+    _check_out(str(sidecar_path(args.out)), [args.params])
+    if args.duration <= 0 or args.rate <= 0:
+        raise CLIError("--duration and --rate must be positive")
+    p = load_params(args.params, base=args.preset)
+    opts = RecordOptions(duration=args.duration, sample_rate=args.rate, candidates=args.candidates,
+                         voltage_noise_std=args.voltage_noise,
+                         extra={"true_params": str(args.params)})
+    quiet = getattr(args, "json", False)
+    cols, meta = synthesize(p, seed=args.seed, opts=opts,
+                            progress=None if quiet else (lambda e: print(f"record: candidate {e}", file=sys.stderr)))
+    csv, side = save_recording(args.out, cols, meta, protect=[args.params])
+    sel = meta["excitation"]["selected"]
+    obj = {"recording": str(csv), "sidecar": str(side), "n_samples": int(len(cols["t"])),
+           "sample_rate_hz": meta["sample_rate_hz"], "duration_s": float(cols["t"][-1]),
+           "excitation_cond": sel.get("cond"), "saturated_fraction": sel["saturated_fraction"], "synthetic": True}
+    emit(args, obj, f"wrote {csv} and {side}: {obj['n_samples']} samples at {meta['sample_rate_hz']:g} Hz, "
+                    f"excitation condition number {sel.get('cond', float('nan')):.3g}, saturated {100 * sel['saturated_fraction']:.1f} % "
+                    "of the samples (SYNTHETIC)")
+    return 0
+
+
+def cmd_identify(args):
+    from identification.identify import identify
+
+    _check_out(args.out, [args.recording, args.init, str(Path(args.recording).with_suffix(".json"))])
+    if args.plot:
+        _check_out(args.plot, [args.recording, args.init])
+    if args.starts < 1 or args.max_iter < 1:
+        raise CLIError("--starts and --max-iter must be at least 1")
+    res = identify(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
+                   model=args.model, out=args.out, plot=args.plot, resume=args.resume,
+                   n_starts=args.starts, spread=args.spread, seed=args.seed, optimizer=args.optimizer,
+                   max_iter=args.max_iter, lr=args.lr,
+                   progress=not (args.no_progress or getattr(args, "json", False)))
+    lines = [f"wrote {args.out}: converged={res['converged']} after {res['iterations']} iterations, "
+             f"{res['wall_time_s']:.0f} s; cost {res['fit']['cost']:.1f}, sigma_hat {res['fit']['sigma_hat']:.3f}"]
+    for name, g in res["groups"].items():
+        mark = "identifiable" if name in res["identifiable"] else "not identifiable"
+        std = f"{g['rel_std_pct']:.3g} %" if g["rel_std_pct"] is not None else "inf"
+        lines.append(f"  {name:12s} {g['value']:.6g} (initial {g['initial']:.4g}, std {std}) {mark}")
+    lines.append("fit, relative error %: " + ", ".join(f"{k} {v:.3g}" for k, v in res["fit"]["rel_err_pct"].items()))
+    summary = {k: res[k] for k in ("converged", "iterations", "wall_time_s", "identifiable")}
+    summary.update(out=args.out, fit=res["fit"], unidentifiable=[u["names"] for u in res["unidentifiable"]])
+    emit(args, summary, "\n".join(lines))
+    return 0
+
+
+def cmd_validate(args):
+    from identification.identify import validate
+
+    if args.plot:
+        _check_out(args.plot, [args.recording, args.params])
+    res = validate(args.recording, args.params, preset_name=args.preset, model=args.model, plot=args.plot)
+    emit(args, res, "relative error % (100·‖ŷ−y‖/‖y−ȳ‖): " +
+         ", ".join(f"{k} {v:.3g}" for k, v in res["rel_err_pct"].items()))
+    return 0
