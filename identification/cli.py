@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import os
 import sys
 
 # topic modules, in the order their subcommands appear in ``robotau --help``
@@ -82,20 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-# Batched commands split their batch over JAX devices; on a CPU-only host, one XLA device per
-# core lets the shards run in parallel. Must be set before JAX is first imported.
-_MULTI_DEVICE_COMMANDS = ("sweep", "bench")
-
-
-def _use_all_cpu_cores(argv) -> None:
-    if argv and argv[0] in _MULTI_DEVICE_COMMANDS and "jax" not in sys.modules:
-        flag = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
-        if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
-
-
 def main(argv: list[str] | None = None) -> int:
-    _use_all_cpu_cores(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
