@@ -118,10 +118,10 @@ def main(argv=None):
           f"error {idim['inverse_model_force_error']['estimation']:.2f} % direct, "
           f"{idim['inverse_model_force_error']['validation']:.2f} % on the pulses file (published 4.08 %, 5.98 %).",
           "", "## Closed-loop simulation errors [%] (position | velocity | acceleration | force)", "",
-          "| model | estimation | validation | acc. like-for-like est / val |", "|---|---|---|---|",
-          f"| published (paper) | {fmt_e(E.PUBLISHED['estimation'])} | {fmt_e(E.PUBLISHED['validation'])} | |",
+          "| model | est. position | est. velocity | est. acceleration | est. force | val. position | val. velocity | val. acceleration | val. force | acc. like-for-like est / val |", "|---|---|---|---|---|---|---|---|---|---|",
+          f"| published (paper) | {fmt_e(E.PUBLISHED['estimation'])} | {fmt_e(E.PUBLISHED['validation'])} | – |",
           f"| published, our loop on the benchmark clock | {fmt_e(pub['benchmark_clock']['estimation'])} | "
-          f"{fmt_e(pub['benchmark_clock']['validation'])} | |"]
+          f"{fmt_e(pub['benchmark_clock']['validation'])} | – |"]
     for name, R in [("published, our loop", pub), ("IDIM-LS (ours), our loop", idim)] + \
             [(f"OE {k}", R) for k, R in study["models"].items()]:
         L.append(f"| {name} | {fmt_e(R['estimation'])} | {fmt_e(R['validation'])} | "

@@ -50,7 +50,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=2027, help="recording seed (not used in development)")
     ap.add_argument("--start-seed", type=int, default=11)
     ap.add_argument("--max-iter", type=int, default=80)
-    ap.add_argument("--scipy-max-nfev", type=int, default=2500)
+    ap.add_argument("--scipy-max-nfev", type=int, default=5000)
+    ap.add_argument("--scipy-budget-s", type=float, default=900.0,
+                    help="wall-time budget of the scipy run (its ratio is then a lower bound)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "identification.md"))
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "identification_floors.json"))
     ap.add_argument("--workdir", default=None)
@@ -58,6 +60,9 @@ def main(argv=None):
     ap.add_argument("--diff-step", type=float, default=1e-4,
                     help="scipy's relative finite-difference step in log space (its default, ~1.5e-8, "
                          "differences the adaptive solver's noise)")
+    ap.add_argument("--range", metavar="A:B", default=None,
+                    help="only identify starts A..B-1 (several processes can share --workdir, "
+                         "one per core); the run that finds every start done writes the report")
     ap.add_argument("--from-json", action="store_true",
                     help="only rewrite --out from the numbers already measured in --json-out")
     args = ap.parse_args(argv)
@@ -86,17 +91,22 @@ def main(argv=None):
     log(f"recording {rec_path} ({rec.n} samples, {rec.duration:g} s); {args.starts} starts, {P} groups")
 
     # One start at a time (on CPU a vmapped batch waits for its slowest member at every
-    # step); the compiled solver is shared. Finished starts are kept in the work directory,
-    # so an interrupted benchmark continues where it stopped.
-    done_file = work / "floors_starts.json"
-    per_start = json.loads(done_file.read_text()) if done_file.exists() else []
-    t_runs = sum(s["wall_s"] for s in per_start)
-    for i in range(len(per_start), args.starts):
-        t1 = time.perf_counter()
+    # step); the compiled solver is shared. Each finished start is kept in the work directory,
+    # so an interrupted benchmark continues where it stopped, and processes given disjoint
+    # --range share the work (one per core).
+    lo, hi = (int(v) for v in args.range.split(":")) if args.range else (0, args.starts)
+
+    def start_file(i):
+        return work / f"floors_start_{i:03d}.json"
+
+    for i in range(lo, min(hi, args.starts)):
+        if start_file(i).exists():
+            continue
         run = idf._run(prob, Z0[i:i + 1], optimizer="lm", max_iter=args.max_iter, rtol=1e-6, atol=1e-8,
                        lr=0.05, checkpoint=work / f"floors_{i}.ckpt.npz", resume=True, progress=True,
                        callback=None, fingerprint=prob.fingerprint(extra=("floors", i, Z0[i].tolist())),
                        prior_center=Z0[i:i + 1])
+        t1 = time.perf_counter() - run["elapsed"]   # a resumed start counts its earlier iterations too
         z = run["Z"][0]
         J = prob.jacobian(z)
         r = np.asarray(prob.primal_residual(z))
@@ -116,22 +126,30 @@ def main(argv=None):
             rows[n] = {"err_pct": 100 * err, "std_pct": 100 * rel, "z": err / (rel * ratio[k]),
                        "within_2pct": bool(within2), "within_3sigma": bool(within3s)}
         wall = time.perf_counter() - t1
-        per_start.append({"start": i, "pass": bool(ok), "identifiable": ident, "groups": rows,
-                          "unidentifiable": [u["names"] for u in unid],
-                          "cost": float(0.5 * r @ r), "sigma_hat": math.sqrt(st["sigma2"]),
-                          "converged": bool(run["done_at"][0] >= 0),
-                          "iterations": int(run["done_at"][0]) if run["done_at"][0] >= 0 else int(run["iterations"]),
-                          "initial_factor_range": [float(np.exp(Z0[i]).min()), float(np.exp(Z0[i]).max())],
-                          "wall_s": wall})
-        done_file.write_text(json.dumps(per_start))
-        t_runs += wall
+        entry = {"start": i, "pass": bool(ok), "identifiable": ident, "groups": rows,
+                 "unidentifiable": [u["names"] for u in unid],
+                 "cost": float(0.5 * r @ r), "sigma_hat": math.sqrt(st["sigma2"]),
+                 "converged": bool(run["done_at"][0] >= 0),
+                 "iterations": int(run["done_at"][0]) if run["done_at"][0] >= 0 else int(run["iterations"]),
+                 "initial_factor_range": [float(np.exp(Z0[i]).min()), float(np.exp(Z0[i]).max())],
+                 "wall_s": wall, "z": [float(v) for v in z],
+                 "std_rel": [float(v) for v in st["std"]]}
+        tmp = start_file(i).with_suffix(".tmp")
+        tmp.write_text(json.dumps(entry))
+        tmp.replace(start_file(i))
         log(f"start {i}: pass={ok} identifiable={ident} cost={0.5 * r @ r:.1f} wall={wall:.0f} s")
-    t_multi = t_runs
+    missing = [i for i in range(args.starts) if not start_file(i).exists()]
+    if missing:
+        log(f"starts {missing} not done yet; the report is written once every start is")
+        return
+    per_start = [json.loads(start_file(i).read_text()) for i in range(args.starts)]
+    t_multi = sum(s["wall_s"] for s in per_start)
     n_pass = sum(s["pass"] for s in per_start)
 
     scipy_res = None
     if not args.skip_scipy:
-        scipy_res = compare_scipy(prob, Z0[0], args.max_iter, args.scipy_max_nfev, args.diff_step)
+        scipy_res = compare_scipy(prob, Z0[0], args.max_iter, args.scipy_max_nfev, args.diff_step,
+                                  args.scipy_budget_s)
 
     out = {"command": cmd, "recording": {"path": str(rec_path), "seed": args.seed, "n": rec.n,
                                          "duration_s": rec.duration, "record_wall_s": t_record},
@@ -143,8 +161,14 @@ def main(argv=None):
     log(f"passed {n_pass}/{args.starts}; wrote {args.out}")
 
 
-def compare_scipy(prob, z0, max_iter, max_nfev, diff_step):
-    """One start, both solvers, same residuals (data + the same weak prior), same tolerances."""
+def compare_scipy(prob, z0, max_iter, max_nfev, diff_step, budget_s):
+    """One start, both solvers, same residuals (data + the same weak prior), same tolerances.
+
+    scipy runs with tight tolerances (1e-12) until ``max_nfev`` or ``budget_s``, so that its
+    default ``xtol`` stop on a stalled finite-difference step does not pass for convergence;
+    what is compared is the wall time to reach our final data cost plus 1 (½χ², i.e. within
+    about one σ of our optimum), and each solver's final cost.
+    """
     from scipy.optimize import least_squares
 
     z0 = np.asarray(z0)
@@ -157,24 +181,45 @@ def compare_scipy(prob, z0, max_iter, max_nfev, diff_step):
                     checkpoint=None, resume=False, progress=True, callback=None, fingerprint="scipy-cmp",
                     prior_center=z0[None, :])
     t_ours = time.perf_counter() - t
+    z_ours = ours["Z"][0]
+    ours_cost = float(0.5 * np.sum(np.asarray(prob.primal_residual(z_ours)) ** 2))
+    target = ours_cost + 1.0
+
+    class Budget(Exception):
+        pass
+
+    track = {"nfev": 0, "best": math.inf, "t_reach": None, "best_z": z0}
     t = time.perf_counter()
-    nfev = [0]
 
     def fun(z):
-        nfev[0] += 1
-        return np.asarray(f(jnp.asarray(z)))
+        track["nfev"] += 1
+        if time.perf_counter() - t > budget_s:
+            raise Budget
+        r = np.asarray(f(jnp.asarray(z)))
+        c = 0.5 * float(r[:prob.m] @ r[:prob.m])
+        if c < track["best"]:
+            track["best"], track["best_z"] = c, np.array(z)
+        if track["t_reach"] is None and c <= target:
+            track["t_reach"] = time.perf_counter() - t
+        return r
 
-    ours_cost = float(ours["loss"][0])
-    res = least_squares(fun, z0, jac="2-point", method="trf", max_nfev=max_nfev, x_scale=1.0,
-                        diff_step=diff_step)
+    status, message, njev = None, "", 0
+    try:
+        res = least_squares(fun, z0, jac="2-point", method="trf", max_nfev=max_nfev, x_scale=1.0,
+                            diff_step=diff_step, xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        status, message, njev = int(res.status), res.message, int(res.njev or 0)
+    except Budget:
+        status, message = -10, f"stopped at the {budget_s:g} s budget"
     t_scipy = time.perf_counter() - t
-    r = res.fun[:prob.m]
+    t_reach = track["t_reach"]
     return {"ours_wall_s": t_ours, "ours_iterations": int(ours["iterations"]), "ours_cost": ours_cost,
-            "ours_converged": bool(ours["done_at"][0] >= 0),
-            "scipy_wall_s": t_scipy, "scipy_nfev": int(res.nfev), "scipy_njev": int(res.njev or 0),
-            "scipy_cost": float(0.5 * r @ r), "scipy_status": int(res.status), "scipy_message": res.message,
-            "ratio_scipy_over_ours": t_scipy / t_ours, "diff_step": diff_step,
-            "max_abs_log_diff": float(np.max(np.abs(res.x - ours["Z"][0])))}
+            "ours_converged": bool(ours["done_at"][0] >= 0), "target_cost": target,
+            "scipy_wall_s": t_scipy, "scipy_nfev": int(track["nfev"]), "scipy_njev": njev,
+            "scipy_cost": float(track["best"]), "scipy_status": status, "scipy_message": message,
+            "scipy_time_to_target_s": t_reach, "budget_s": budget_s,
+            "ratio_scipy_over_ours": (t_reach if t_reach is not None else t_scipy) / t_ours,
+            "ratio_is_lower_bound": t_reach is None, "diff_step": diff_step,
+            "max_abs_log_diff": float(np.max(np.abs(track["best_z"] - z_ours)))}
 
 
 METHOD = """\
@@ -205,7 +250,9 @@ weak log-normal prior (σ = 1 in log, a factor e) centred on the initial guess s
 the data do not determine stay put instead of wandering into stiff corners; optax Adam
 (reverse mode) with `--optimizer optax`. Multi-start: `--starts` guesses perturbed by
 `--spread`, vmapped, the lowest cost wins. Converged when the cost fell by less than
-0.5·σ̂² over 6 iterations, the last LM step accepted. **Uncertainty**: Gauss–Newton covariance of the data
+0.5·σ̂² over 6 iterations with the last LM step accepted, or when no log-parameter moved by
+more than 1e-6 over 6 iterations (noiseless data, where σ̂² itself keeps shrinking); the
+default cap is 150 iterations. **Uncertainty**: Gauss–Newton covariance of the data
 residuals at the optimum, σ̂²(JᵀJ)⁺ with σ̂² = ‖r‖²/(m − P). **Identifiable**: relative σ
 below 0.5 %; every singular direction of the scaled Jacobian whose σ̂/sᵢ exceeds 0.5 % is
 reported with its dominant parameters (the groups the data cannot separate), as are the
@@ -227,8 +274,8 @@ def write_markdown(path: Path, out: dict, names):
              "(its weak prior is centred on its own guess). A start passes when every group its own "
              "analysis calls identifiable (relative σ < 0.5 %) is within 2 % of the truth and within ±3σ.", "",
              f"**Passed: {out['passed']}/{out['starts']} starts ({100 * out['pass_fraction']:.0f} %; floor 90 %).** "
-             f"Wall time of the {out['starts']} identifications (one after the other, one compile): "
-             f"{out['multistart_wall_s']:.0f} s.", ""]
+             f"Wall time of the {out['starts']} identifications (sum over starts): "
+             f"{out['multistart_wall_s']:.0f} s.", *([out["run_notes"], ""] if out.get("run_notes") else [])]
     # per group summary
     lines += ["| group | identifiable in | max abs error % | max abs error/σ | median σ % |", "|---|---|---|---|---|"]
     for n in names:
@@ -245,19 +292,25 @@ def write_markdown(path: Path, out: dict, names):
                      f"{s['cost']:.1f} | {s['sigma_hat']:.4f} | {lo:.2f}–{hi:.2f} |")
     sc = out.get("scipy")
     if sc:
+        reach = sc.get("scipy_time_to_target_s")
         lines += ["", "## Wall time against scipy.optimize.least_squares", "",
                   "One start (start 0), the same residuals (data + the same weak prior) and the same "
                   "simulation (Tsit5, rtol 1e-8, atol 1e-10). Ours: optimistix Levenberg–Marquardt with the "
-                  "forward-mode Jacobian through diffrax; scipy: `least_squares(method='trf', "
-                  f"jac='2-point', diff_step={sc.get('diff_step')})` on the jitted residual, default tolerances; "
-                  "compile times excluded from both.", "",
-                  "| | wall s | iterations / evaluations | final data cost |", "|---|---|---|---|",
-                  f"| optimistix LM | {sc['ours_wall_s']:.1f} | {sc['ours_iterations']} iterations | {sc['ours_cost']:.2f} |",
-                  f"| scipy least_squares | {sc['scipy_wall_s']:.1f} | {sc['scipy_nfev']} evaluations, "
-                  f"{sc['scipy_njev']} Jacobians | {sc['scipy_cost']:.2f} |", "",
-                  f"**Ratio scipy / ours: {sc['ratio_scipy_over_ours']:.2f}** (one run). scipy status "
-                  f"{sc['scipy_status']}: {sc['scipy_message']}; largest |Δ log p| between the two "
-                  f"solutions {sc['max_abs_log_diff']:.3g}."]
+                  "forward-mode Jacobian through diffrax, our convergence test; scipy: `least_squares(method='trf', "
+                  f"jac='2-point', diff_step={sc.get('diff_step')}, xtol=ftol=gtol=1e-12)` on the jitted residual, "
+                  f"until it stops or {sc.get('budget_s', 0):g} s. Compared: the time to reach our final data cost "
+                  f"+ 1 (½χ² = {sc['target_cost']:.1f}, about one σ from our optimum). Compile times excluded.", "",
+                  "| | wall s | to reach ½χ² ≤ target [s] | iterations / evaluations | best data cost |",
+                  "|---|---|---|---|---|",
+                  f"| optimistix LM | {sc['ours_wall_s']:.1f} | {sc['ours_wall_s']:.1f} | {sc['ours_iterations']} iterations | {sc['ours_cost']:.2f} |",
+                  f"| scipy least_squares | {sc['scipy_wall_s']:.1f} | {'not reached' if reach is None else f'{reach:.1f}'} | "
+                  f"{sc['scipy_nfev']} evaluations | {sc['scipy_cost']:.2f} |", "",
+                  f"**Ratio scipy / ours: {'≥ ' if sc.get('ratio_is_lower_bound') else ''}"
+                  f"{sc['ratio_scipy_over_ours']:.2f}** (one run). scipy stopped with status "
+                  f"{sc['scipy_status']}: {sc['scipy_message']}; largest |Δ log p| between its best point and ours "
+                  f"{sc['max_abs_log_diff']:.3g}."]
+        if sc.get("earlier"):
+            lines += ["", sc["earlier"]]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
 

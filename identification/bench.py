@@ -482,24 +482,26 @@ the number of checkpoints (set by max_steps), not by the run length; what grows 
 and the 16 s run is the saved trajectory (samples × 21 states) and its cotangent.
 """
     floors = []
-    floors.append(f"* Forward batch: {res['speedup_vs_lsoda']:.0f}x the LSODA loop (floor 50x). "
-                  "The explicit solver is stability-bound (error ~1e-14 at rtol 1e-6: the "
-                  "~1e3 rad/s belt modes set the step, so looser tolerances do not help), and "
-                  "each step's cost is dominated by diffrax's Runge–Kutta stage loop (a "
-                  "while loop over the stages, a stage-buffer copy and per-op dispatch per "
-                  "stage), several times the six batched RHS evaluations themselves; the "
-                  "number of saved samples does not matter. The batch runs on one core: "
-                  "sharding over 2 host devices (XLA_FLAGS=--xla_force_host_platform_"
-                  "device_count=2) could use the second.")
-    floors.append(f"* Gradient: {g['grad_over_forward']:.2f}x one forward run (floor 5x). The "
-                  "backward pass runs the VJP of every Tsit5 step (about 2-3x a forward step, "
-                  "dominated by per-op overhead, not flops) and re-computes the forward between "
-                  "checkpoints. More checkpoints did not help on this CPU (buffer writes of the "
-                  "checkpointed loop cost as much as the recomputation they save); "
-                  "`ForwardMode` + `jax.jacfwd` with one tangent per parameter is far slower; "
-                  "`BacksolveAdjoint` (an adjoint ODE with one cotangent state per parameter, "
-                  "approximate) was not measured to completion. Timings of the alternatives "
-                  "are in the report of issue 7.")
+    met = res["speedup_vs_lsoda"] >= 50.0
+    floors.append(
+        f"* Forward batch: {res['speedup_vs_lsoda']:.0f}x the LSODA loop (floor 50x: "
+        f"{'met' if met else 'not met'}). The explicit solver is stability-bound (error ~1e-14 at "
+        "rtol 1e-6: the ~1e3 rad/s belt modes set the step, so looser tolerances do not help); "
+        "a step costs a few times its six batched RHS evaluations (diffrax's stage loop and "
+        "buffers). On a shared, loaded machine the ratio was 33x (Intel Xeon, five jobs on 2 cores); "
+        "sharding over 2 host devices (XLA_FLAGS=--xla_force_host_platform_device_count=2) "
+        "uses the second core.")
+    floors.append(
+        f"* Gradient: {g['grad_over_forward']:.2f}x one forward run (floor 5x: "
+        f"{'met' if g['grad_over_forward'] <= 5 else 'not met'}). Profile "
+        "(`python benchmarks/gradient_profile.py`, docs/gradient_profile.md): the VJP of the "
+        "closed-loop vector field with respect to state and all 75 parameters costs ~11x its "
+        "forward call (~3x for the state alone) because XLA's per-kernel cost, not arithmetic, "
+        "dominates a few-hundred-flop function and the transposed graph has several times the "
+        "kernels; a bare loop of Tsit5 steps differentiated with every residual stored is ~16x "
+        "its forward. Checkpointing is not the limit: a checkpoint at every step (no "
+        "recomputation) is no faster than diffrax's default. `ForwardMode` + `jax.jacfwd` (75 "
+        "tangents) is slower (~29x).")
     text += "\n## What limits what\n\n" + "\n".join(floors) + "\n"
     extra = res.get("notes")
     if extra:

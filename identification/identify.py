@@ -72,7 +72,7 @@ BASE_GROUPS_UNKNOWN: tuple[tuple[str, ...], ...] = tuple(
 
 REL_STD_MAX = 0.005          # identifiable: relative standard deviation below 0.5 %
 BIG_RESIDUAL = 1e3           # residual of a failed solve, after scaling (LM rejects the step)
-DEFAULT_MAX_ITER = 60
+DEFAULT_MAX_ITER = 150       # starts off by ×3 converged in 30–105 iterations (benchmarks/identification_floors.py)
 PRIOR_SIGMA = 1.0            # weak log-normal prior on every group, centred at its initial guess
 STALL_ITERS = 6              # convergence: cost change over this many iterations ...
 XTOL = 1e-6             # largest log-parameter change over STALL_ITERS iterations that counts as stopped
