@@ -57,6 +57,38 @@ def per_call_us(fn, *args) -> float:
     return best / N * 1e6
 
 
+def coefficients(p):
+    """Per-joint coefficient rows (b, h, v) of the lagrange model, as bench.numpy_params."""
+    def g(n):
+        return jnp.stack([getattr(p, n + j) for j in "bhv"])
+    rp4 = g("rp4")
+    s4 = jnp.stack([jnp.ones_like(rp4[0]), 1.0 / rp4[1] ** 2, 1.0 / rp4[2] ** 2])
+    zero = 0.0 * p.g
+    return jnp.stack([g("i"), g("rp3"), g("KT1"), g("KT2"), g("Kt"), g("Ra"), g("cm") + g("c1"),
+                      g("c2"), g("c3") * s4, g("Jm") + g("Jp1"), g("Jp2") + g("Jp3"), g("Jp4") * s4,
+                      jnp.stack([p.m2, p.D, p.g]), jnp.stack([p.Izz1 + p.Izz2, zero, zero])])
+
+
+def coefficient_field(C, y, u):
+    """dy/dt from the coefficient array: bench.numpy_model_rhs in jnp, without in-place writes."""
+    i, rp3, KT1, KT2, Kt, Ra, c1, c2, c3, J1, J2, J3, mdg, iz = C
+    m2, D, grav = mdg
+    q, qd = y[:9].reshape(3, 3), y[9:].reshape(3, 3)
+    th1, th2, x = q[:, 0], q[:, 1], q[:, 2]
+    k1 = KT1 * (th2 - th1 / i)
+    f0 = k1 / i + Kt * (u - Kt * qd[:, 0]) / Ra - c1 * qd[:, 0]
+    e2b = x[0] - th2[0] / i[0]
+    k2 = KT2[1:] * (rp3[1:] * th2[1:] - x[1:])
+    f1 = jnp.concatenate([(-k1[0] + KT2[0] * e2b / i[0])[None], -k1[1:] - rp3[1:] * k2]) - c2 * qd[:, 1]
+    r, thd, rd = x[1], qd[0, 2], qd[1, 2]
+    f2 = jnp.concatenate([(-KT2[0] * e2b)[None], k2]) - c3 * qd[:, 2] + jnp.stack(
+        [-2.0 * m2 * r * rd * thd, m2 * r * thd * thd, -m2 * grav])
+    a, b, mD = J3[0] + iz[0] + m2 * (D * D + r * r), J3[1] + m2, m2 * D
+    det = a * b - mD * mD
+    z2 = jnp.stack([(b * f2[0] - mD * f2[1]) / det, (a * f2[1] - mD * f2[0]) / det, f2[2] / (J3[2] + m2)])
+    return jnp.concatenate([y[9:], jnp.stack([f0 / J1, f1 / J2, z2], axis=1).ravel()])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(ROOT / "docs" / "gradient_profile.md"))
@@ -98,6 +130,24 @@ def main(argv=None):
             return nudge(s, gs), jax.tree.map(jnp.add, g, gp)
         return jax.lax.fori_loop(0, N, body, (s, jax.tree.map(jnp.zeros_like, p)))
 
+    # Prototype of the fix: the same closed loop written on one (14, 3) array of per-joint
+    # coefficients computed from Params outside the loop (so the loop's VJP accumulates one
+    # array's cotangent instead of 75 scalar leaves'), equal to the model bit for bit here.
+    C = coefficients(p)
+
+    def field_c(t, s, C):
+        y, x = s
+        u, dx = ctrl(t, y, x)
+        return coefficient_field(C, y, u), dx
+
+    def vjp_coef_loop(C, s):
+        def body(i, c):
+            s, g = c
+            d, vjp = jax.vjp(lambda C, s: field_c(i * DT, s, C), C, s)
+            gC, gs = vjp(d)
+            return nudge(s, gs), g + gC
+        return jax.lax.fori_loop(0, N, body, (s, jnp.zeros_like(C)))
+
     term = diffrax.ODETerm(field)
     solver = diffrax.Tsit5()
 
@@ -118,6 +168,10 @@ def main(argv=None):
     rows["JVP w.r.t. the state, one tangent"] = per_call_us(jax.jit(jvp_loop), p, s0)
     rows["VJP w.r.t. the state"] = per_call_us(jax.jit(vjp_state_loop), p, s0)
     rows["VJP w.r.t. the state and all 75 parameters"] = per_call_us(jax.jit(vjp_all_loop), p, s0)
+    rows["prototype: field on a (14, 3) coefficient array, one call"] = per_call_us(
+        jax.jit(lambda C, s: jax.lax.fori_loop(0, N, lambda i, s: nudge(s, field_c(i * DT, s, C)), s)), C, s0)
+    rows["prototype: its VJP w.r.t. the state and the coefficient array"] = per_call_us(
+        jax.jit(vjp_coef_loop), C, s0)
     rows["Tsit5 step (6 field calls), forward"] = per_call_us(jax.jit(steps_loss), p, s0)
     rows["Tsit5 step, gradient through a plain loop (all residuals stored)"] = per_call_us(
         jax.jit(jax.grad(steps_loss)), p, s0)
@@ -136,6 +190,9 @@ def main(argv=None):
     t_e = per_call_us(every, p) * N / n_steps
     rows["bench: the same with a checkpoint at every step (no recomputation), per step"] = t_e
 
+    probe = (s0[0] + 1e-3, s0[1])
+    same = float(jnp.max(jnp.abs(field_c(0.3, probe, C)[0] - field(0.3, probe, p)[0])
+                         / (jnp.abs(field(0.3, probe, p)[0]) + 1e-12)))
     base = rows["vector field (model + PID), one call"]
     lines = ["# Profile of the reverse-mode gradient", "",
              "Written by `python benchmarks/gradient_profile.py`; every number comes from that one run "
@@ -157,9 +214,12 @@ def main(argv=None):
               "already past the 5x floor. diffrax's checkpointing is not what limits it "
               f"(the bench's adaptive solve: {t_g / t_f:.1f}x with diffrax's default checkpoints, "
               f"{t_e / t_f:.1f}x with one at every step, i.e. without any recomputation).",
-              "* To reach 5x the vector field's VJP would have to cost about as much as 4 forward "
-              "calls: a hand-written adjoint of the closed loop (custom_vjp), or fewer, larger "
-              "kernels (the per-joint equations as (3,)-vectors, as the NumPy baseline is written)."]
+              "* What it costs is the 75 parameter leaves: the same field written on one (14, 3) "
+              "coefficient array computed outside the loop (largest relative difference from the "
+              f"model {same:.1e}) has a VJP of "
+              f"{rows['prototype: its VJP w.r.t. the state and the coefficient array']:.2f} µs against "
+              f"{vjp_all:.2f} µs (the PID's own dependence on Params is held fixed in the prototype). The fix is that layout in the model itself (coefficients from Params "
+              "once per solve, the chain rule to the 75 leaves outside the loop); not done yet."]
     Path(args.out).write_text("\n".join(lines) + "\n")
     for k, v in rows.items():
         print(f"{v:9.2f} us  {v / base:6.1f}x  {k}")
