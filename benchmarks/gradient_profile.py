@@ -194,6 +194,7 @@ def main(argv=None):
     same = float(jnp.max(jnp.abs(field_c(0.3, probe, C)[0] - field(0.3, probe, p)[0])
                          / (jnp.abs(field(0.3, probe, p)[0]) + 1e-12)))
     base = rows["vector field (model + PID), one call"]
+    vjp_coef = rows["prototype: its VJP w.r.t. the state and the coefficient array"]
     lines = ["# Profile of the reverse-mode gradient", "",
              "Written by `python benchmarks/gradient_profile.py`; every number comes from that one run "
              f"({B.machine()}). Each row is the cost of one call inside a `fori_loop` of {N}, best of 5, "
@@ -214,12 +215,17 @@ def main(argv=None):
               "already past the 5x floor. diffrax's checkpointing is not what limits it "
               f"(the bench's adaptive solve: {t_g / t_f:.1f}x with diffrax's default checkpoints, "
               f"{t_e / t_f:.1f}x with one at every step, i.e. without any recomputation).",
-              "* What it costs is the 75 parameter leaves: the same field written on one (14, 3) "
+              "* Part of it is the 75 parameter leaves: the same field written on one (14, 3) "
               "coefficient array computed outside the loop (largest relative difference from the "
               f"model {same:.1e}) has a VJP of "
               f"{rows['prototype: its VJP w.r.t. the state and the coefficient array']:.2f} µs against "
-              f"{vjp_all:.2f} µs (the PID's own dependence on Params is held fixed in the prototype). The fix is that layout in the model itself (coefficients from Params "
-              "once per solve, the chain rule to the 75 leaves outside the loop); not done yet."]
+              f"{vjp_all:.2f} µs (the PID's own dependence on Params is held fixed in the prototype).",
+              f"* That layout in the model would save about 6 × {vjp_all - vjp_coef:.1f} = "
+              f"{6 * (vjp_all - vjp_coef):.0f} µs of the {t_g:.0f} µs of a gradient step, i.e. "
+              f"{t_g / t_f:.1f}x → about {(t_g - 6 * (vjp_all - vjp_coef)) / t_f:.1f}x: worth doing, "
+              "not enough for 5x. The rest is the reverse of the Runge–Kutta step itself (stage "
+              "buffer, error estimate, dense output for SaveAt), which only a hand-written adjoint of "
+              "the whole step (custom_vjp around the solve) would remove. Neither is done yet."]
     Path(args.out).write_text("\n".join(lines) + "\n")
     for k, v in rows.items():
         print(f"{v:9.2f} us  {v / base:6.1f}x  {k}")

@@ -502,7 +502,9 @@ and the 16 s run is the saved trajectory (samples × 21 states) and its cotangen
         "its forward. Checkpointing is not the limit: a checkpoint at every step (no "
         "recomputation) is no faster than diffrax's default. `ForwardMode` + `jax.jacfwd` (75 "
         "tangents) is slower (~29x). Most of the VJP is the 75 parameter leaves: the profile's "
-        "prototype of the field on one (14, 3) coefficient array has a VJP ~3x cheaper.")
+        "prototype of the field on one (14, 3) coefficient array has a VJP ~3x cheaper, which "
+        "would bring the ratio to about 9x; the rest is the reverse of the Runge–Kutta step "
+        "itself.")
     text += "\n## What limits what\n\n" + "\n".join(floors) + "\n"
     extra = res.get("notes")
     if extra:
