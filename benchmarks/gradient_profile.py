@@ -2,7 +2,7 @@
 
     python benchmarks/gradient_profile.py [--out docs/gradient_profile.md]
 
-The bench's gradient of a 16 s tracking loss costs ~12x one forward run (floor 5x). This
+The bench's gradient of a 16 s tracking loss costs several forward runs (floor 5x). This
 script takes the cost apart, bottom up, each row timed in the same process (best of 5,
 compile excluded) on the closed loop of the bench (lagrange model + PID):
 

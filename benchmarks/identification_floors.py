@@ -1,6 +1,6 @@
 """The identification floors of issue 5, measured; writes docs/identification.md.
 
-    python benchmarks/identification_floors.py [--starts 20] [--seed 2027] [--max-iter 80]
+    python benchmarks/identification_floors.py [--starts 20] [--seed 2027] [--max-iter 120]
 
 1. A fresh noisy synthetic recording (``robotau record`` defaults, seed ``--seed``, one not
    used while developing) of the shipped true parameters ``data/robotau_synthetic_01_true_params.json``.
@@ -49,7 +49,7 @@ def main(argv=None):
     ap.add_argument("--starts", type=int, default=20)
     ap.add_argument("--seed", type=int, default=2027, help="recording seed (not used in development)")
     ap.add_argument("--start-seed", type=int, default=11)
-    ap.add_argument("--max-iter", type=int, default=80)
+    ap.add_argument("--max-iter", type=int, default=120)
     ap.add_argument("--scipy-max-nfev", type=int, default=5000)
     ap.add_argument("--scipy-budget-s", type=float, default=900.0,
                     help="wall-time budget of the scipy run (its ratio is then a lower bound)")

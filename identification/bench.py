@@ -488,23 +488,17 @@ and the 16 s run is the saved trajectory (samples × 21 states) and its cotangen
         f"{'met' if met else 'not met'}). The explicit solver is stability-bound (error ~1e-14 at "
         "rtol 1e-6: the ~1e3 rad/s belt modes set the step, so looser tolerances do not help); "
         "a step costs a few times its six batched RHS evaluations (diffrax's stage loop and "
-        "buffers). On a shared, loaded machine the ratio was 33x (Intel Xeon, five jobs on 2 cores); "
-        "sharding over 2 host devices (XLA_FLAGS=--xla_force_host_platform_device_count=2) "
+        "buffers). The ratio depends on the machine and its load: compare it only within a run. "
+        "Sharding over 2 host devices (XLA_FLAGS=--xla_force_host_platform_device_count=2) "
         "uses the second core.")
     floors.append(
         f"* Gradient: {g['grad_over_forward']:.2f}x one forward run (floor 5x: "
-        f"{'met' if g['grad_over_forward'] <= 5 else 'not met'}). Profile "
-        "(`python benchmarks/gradient_profile.py`, docs/gradient_profile.md): the VJP of the "
-        "closed-loop vector field with respect to state and all 75 parameters costs ~11x its "
-        "forward call (~3x for the state alone) because XLA's per-kernel cost, not arithmetic, "
-        "dominates a few-hundred-flop function and the transposed graph has several times the "
-        "kernels; a bare loop of Tsit5 steps differentiated with every residual stored is ~16x "
-        "its forward. Checkpointing is not the limit: a checkpoint at every step (no "
-        "recomputation) is no faster than diffrax's default. `ForwardMode` + `jax.jacfwd` (75 "
-        "tangents) is slower (~29x). Most of the VJP is the 75 parameter leaves: the profile's "
-        "prototype of the field on one (14, 3) coefficient array has a VJP ~3x cheaper, which "
-        "would bring the ratio to about 9x; the rest is the reverse of the Runge–Kutta step "
-        "itself.")
+        f"{'met' if g['grad_over_forward'] <= 5 else 'not met'}). Where the time goes: "
+        "`python benchmarks/gradient_profile.py` (docs/gradient_profile.md) times the vector "
+        "field's JVP and VJP, a bare differentiated loop of Tsit5 steps, the solve with a "
+        "checkpoint at every step, and a prototype of the field on a coefficient array; "
+        "checkpointing is not the limit, the reverse of the small vector field and of the "
+        "Runge–Kutta step under XLA's per-kernel cost is.")
     text += "\n## What limits what\n\n" + "\n".join(floors) + "\n"
     extra = res.get("notes")
     if extra:
