@@ -10,13 +10,16 @@ compile excluded) on the closed loop of the bench (lagrange model + PID):
 2. its JVP with respect to the state (what forward-mode sensitivities cost per tangent);
 3. its VJP with respect to the state only;
 4. its VJP with respect to the state and all 75 ``Params`` leaves (what reverse mode needs);
-5. one Tsit5 step (diffrax's ``step``, fixed dt) in a ``fori_loop``, and the gradient of
+5. a prototype of the same field on one (14, 3) coefficient array computed outside the
+   loop, forward and VJP (is it the 75 leaves that cost?);
+6. one Tsit5 step (diffrax's ``step``, fixed dt) in a ``fori_loop``, and the gradient of
    1000 such steps (``jax.grad`` through the loop: residuals stored per step, no checkpoints);
-6. the bench's own numbers: the full adaptive solve, forward and gradient, per step.
+7. the bench's own solve, forward and gradient, per step, with diffrax's default checkpoints
+   and with a checkpoint at every step (no recomputation).
 
-Rows 3-4 against 1 show that the model's VJP itself, not diffrax's checkpointing, sets the
-ratio; row 5 shows that a bare loop of RK steps without diffrax's bookkeeping has the same
-gradient/forward ratio.
+Rows 3-5 against 1 show what the vector field's VJP costs and how much of it is the
+parameter leaves; rows 6-7 show that the reverse of a Runge–Kutta step is expensive with or
+without diffrax's checkpointing.
 """
 
 from __future__ import annotations
@@ -208,8 +211,7 @@ def main(argv=None):
               f"* The model's VJP with respect to state and parameters costs {vjp_all / base:.1f}x the "
               f"forward field call ({rows['VJP w.r.t. the state']/base:.1f}x for the state alone): "
               "the field is a few hundred scalar flops, so XLA's per-kernel cost, not arithmetic, "
-              "sets both, and the transposed graph has several times the kernels (scatter-adds "
-              "become gathers, each of the 75 parameter leaves gets its own cotangent buffer).",
+              "sets both.",
               f"* A bare loop of Tsit5 steps, differentiated with everything stored, costs "
               f"{step_g / step_f:.1f}x its forward: without any checkpointing, the gradient is "
               "already past the 5x floor. diffrax's checkpointing is not what limits it "

@@ -66,6 +66,10 @@ def main(argv=None):
     ap.add_argument("--from-json", action="store_true",
                     help="only rewrite --out from the numbers already measured in --json-out")
     args = ap.parse_args(argv)
+    try:
+        lo, hi = (int(v) for v in args.range.split(":")) if args.range else (0, args.starts)
+    except ValueError:
+        ap.error(f"--range {args.range!r}: expected A:B, two integers (starts A..B-1)")
     if args.from_json:
         out = json.loads(Path(args.json_out).read_text())
         write_markdown(Path(args.out), out, [idf.group_name(g) for g in idf.BASE_GROUPS_UNKNOWN])
@@ -94,7 +98,6 @@ def main(argv=None):
     # step); the compiled solver is shared. Each finished start is kept in the work directory,
     # so an interrupted benchmark continues where it stopped, and processes given disjoint
     # --range share the work (one per core).
-    lo, hi = (int(v) for v in args.range.split(":")) if args.range else (0, args.starts)
 
     def start_file(i):
         return work / f"floors_start_{i:03d}.json"

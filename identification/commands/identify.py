@@ -47,8 +47,8 @@ def register(subparsers, parent):
     p.add_argument("--spread", type=float, default=1.5, help="perturbation factor of the extra starts")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--optimizer", choices=("lm", "optax"), default="lm")
-    p.add_argument("--max-iter", type=int, default=150,   # = identify.DEFAULT_MAX_ITER (not imported: keeps --help fast)
-                   help="iteration cap (default 150; starts off by x3 converge in 30-105)")
+    p.add_argument("--max-iter", type=int, default=None,
+                   help="iteration cap (default: identify.DEFAULT_MAX_ITER)")
     p.add_argument("--lr", type=float, default=0.05, help="optax learning rate (log space)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_identify)
@@ -105,12 +105,13 @@ def cmd_identify(args):
     _check_out(args.out, [args.recording, args.init, str(Path(args.recording).with_suffix(".json"))])
     if args.plot:
         _check_out(args.plot, [args.recording, args.init])
-    if args.starts < 1 or args.max_iter < 1:
+    if args.starts < 1 or (args.max_iter is not None and args.max_iter < 1):
         raise CLIError("--starts and --max-iter must be at least 1")
+    cap = {} if args.max_iter is None else {"max_iter": args.max_iter}
     res = identify(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
                    model=args.model, out=args.out, plot=args.plot, resume=args.resume,
                    n_starts=args.starts, spread=args.spread, seed=args.seed, optimizer=args.optimizer,
-                   max_iter=args.max_iter, lr=args.lr,
+                   lr=args.lr, **cap,
                    progress=not (args.no_progress or getattr(args, "json", False)))
     lines = [f"wrote {args.out}: converged={res['converged']} after {res['iterations']} iterations, "
              f"{res['wall_time_s']:.0f} s; cost {res['fit']['cost']:.1f}, sigma_hat {res['fit']['sigma_hat']:.3f}"]
