@@ -18,11 +18,16 @@ same samples. Accuracy is matched and reported: each solver's largest link-posit
 against a tight reference (DOP853, rtol 1e-10) on the first members.
 
 (b) Reverse-mode gradient of ``mean((q_link − q_ref)²)`` with respect to every ``Params`` leaf
-(one nominal member) over one forward solve of the same loss, both jitted, compile excluded.
+(one nominal member) over one forward solve of the same loss, both jitted, compile excluded,
+best of 5 interleaved repeats: with simulate's default adjoint (:mod:`robotau_jax.adjoint`) and
+with diffrax's ``RecursiveCheckpointAdjoint``; the two gradients compared, and the gradient
+checked against central differences of the adaptive forward run on ``FD_CHECKED``; the same
+gradient without the step cap of :mod:`robotau_jax.stability` is reported too (it is wrong).
 
 (c) Peak memory of (b): XLA's ``compiled.memory_analysis()`` of the jitted gradient (argument +
-output + temporary buffers); the solver's share is fixed at compile time by the number of
-checkpoints, not by the run length; it is also reported for a 4 s run to show that it is bounded.
+output + temporary buffers), for both adjoints, for the 16 s run and a 4 s run: both are fixed at
+compile time by ``max_steps`` (ours: one state per step; diffrax's: O(√max_steps) checkpoints),
+not by the run length.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ from robotau_jax.models import Lagrange
 from robotau_jax.models.layout import LINK
 from robotau_jax.params import Params, preset
 from robotau_jax.simulate import simulate
+from robotau_jax.stability import max_stable_step
 
 from . import sweep as S
 
@@ -53,6 +59,8 @@ def _held(p: Params):
     return static_equilibrium(Lagrange(), p, S.TRACK_Q0)[0]
 
 SWEPT = tuple(f"{n}{j}" for n in ("KT1", "KT2", "cm", "c1", "c2", "c3") for j in "bhv")
+FD_CHECKED = ("KT2h", "c3h", "Jp4h", "m2", "KT1b")   # part (b)'s gradient against central differences
+FD_REL_STEP = 1e-4
 RTOL, ATOL = 1e-6, 1e-8
 N_SAMPLES = 1601   # 100 Hz over 16 s
 
@@ -96,10 +104,18 @@ def solve_batch(model, batched: Params, ts, *, rtol=RTOL, atol=ATOL, max_steps=5
 
         return jax.vmap(one)(p, c, y, x)
 
+    def one_field(t, s, args):
+        p, c = args
+        u, dx = c(t, s[0], s[1])
+        return model(p, s[0], u), dx
+
+    # simulate's default step cap (robotau_jax.stability), for the stiffest member
+    dtmax = jnp.min(jax.vmap(lambda p, c, y: max_stable_step(one_field, ts[0], (y, jnp.zeros(3)), (p, c),
+                                                             diffrax.Tsit5()))(batched, ctrl, y0))
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field), diffrax.Tsit5(), t0=ts[0], t1=ts[-1], dt0=1e-4,
         y0=(y0, jnp.zeros((b, 3))), args=(batched, ctrl), saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, norm=_member_norm),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, norm=_member_norm, dtmax=dtmax),
         max_steps=max_steps, throw=False)
     ys = jnp.moveaxis(sol.ys[0], 1, 0)
     ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(ys), axis=(1, 2))
@@ -123,14 +139,14 @@ def batch_solver(model, ts, devices=None):
                                  check_vma=False))
 
 
-def tracking_loss_fn(model, ts, *, adjoint=None, max_steps=50_000):
+def tracking_loss_fn(model, ts, *, adjoint=None, max_steps=50_000, dtmax=None):
     """``p -> mean((q_link − q_ref)²)`` for one member (the loss of benchmark part b)."""
     ts = jnp.asarray(ts, float)
 
     def loss(p: Params):
         ctrl = S.tracking_controller(p)
         tr = simulate(model, p, static_equilibrium(model, p, S.TRACK_Q0)[0], ts, controller=ctrl, throw=False,
-                      adjoint=adjoint, max_steps=max_steps, rtol=RTOL, atol=ATOL)
+                      adjoint=adjoint, max_steps=max_steps, rtol=RTOL, atol=ATOL, dtmax=dtmax)
         qref = jax.vmap(lambda t: ctrl.ref(t)[0])(ts)
         return jnp.mean((tr.ys[:, jnp.array(LINK)] - qref) ** 2)
 
@@ -378,24 +394,51 @@ def run(batch: int = 256, *, scipy_subset: int = 16, seed: int = 0, model=None,
 
     # (b) gradient over forward, (c) memory
     p0 = jax.tree.map(jnp.asarray, base)
+    loss = tracking_loss_fn(model, ts)                   # simulate's defaults: DiscreteAdjoint
     adj = diffrax.RecursiveCheckpointAdjoint(checkpoints=grad_checkpoints)
-    loss = tracking_loss_fn(model, ts, adjoint=adj)
+    loss_dfx = tracking_loss_fn(model, ts, adjoint=adj)
     fwd = jax.jit(loss)
     grd = jax.jit(jax.grad(loss))
-    jax.block_until_ready(fwd(p0))
-    jax.block_until_ready(grd(p0))
-    res["forward_s"], _ = _time(fwd, p0, repeat=3)
-    res["grad_s"], g = _time(grd, p0, repeat=3)
+    grd_dfx = jax.jit(jax.grad(loss_dfx))
+    for fn in (fwd, grd, grd_dfx):
+        jax.block_until_ready(fn(p0))
+    # interleaved, best of 5 each: the machine's load drifts between repeats
+    best = {"forward_s": math.inf, "grad_s": math.inf, "grad_diffrax_s": math.inf}
+    for _ in range(5):
+        for key, fn in (("forward_s", fwd), ("grad_s", grd), ("grad_diffrax_s", grd_dfx)):
+            best[key] = min(best[key], _time(fn, p0)[0])
+    res.update(best)
+    g, g_dfx = grd(p0), grd_dfx(p0)
     res["grad_over_forward"] = res["grad_s"] / res["forward_s"]
+    res["grad_diffrax_over_forward"] = res["grad_diffrax_s"] / res["forward_s"]
     res["grad_finite"] = bool(all(np.isfinite(np.asarray(v)) for v in jax.tree.leaves(g)))
+    res["grad_max_rel_diff_vs_diffrax"] = max(
+        abs(float(a) - float(b)) / abs(float(b)) for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_dfx))
+        if float(b) != 0.0)
+    # the gradient is right: central differences of the adaptive forward run
+    fd = {}
+    for name in FD_CHECKED:
+        v = float(getattr(p0, name))
+        d = FD_REL_STEP * v
+        fd[name] = {"grad": float(getattr(g, name)),
+                    "fd": float(fwd(p0.replace(**{name: v + d})) - fwd(p0.replace(**{name: v - d}))) / (2 * d)}
+    res["grad_vs_fd"] = fd
+    res["grad_max_rel_err_vs_fd"] = max(abs(x["grad"] - x["fd"]) / abs(x["fd"]) for x in fd.values())
+    # ... and was not without the step cap (robotau_jax.stability)
+    g_unc = jax.jit(jax.grad(tracking_loss_fn(model, ts, dtmax=jnp.inf)))(p0)
+    res["grad_without_step_cap_vs_fd"] = {n: float(getattr(g_unc, n)) for n in FD_CHECKED}
     res["grad_checkpoints"] = grad_checkpoints
     res["grad_peak_mem_mb"] = _mem_mb(grd.lower(p0).compile())
+    res["grad_diffrax_peak_mem_mb"] = _mem_mb(grd_dfx.lower(p0).compile())
     res["forward_peak_mem_mb"] = _mem_mb(fwd.lower(p0).compile())
-    short = jax.jit(jax.grad(tracking_loss_fn(model, ts[: (N_SAMPLES - 1) // 4 + 1], adjoint=adj)))
-    res["grad_peak_mem_mb_4s"] = _mem_mb(short.lower(p0).compile())
+    ts4 = ts[: (N_SAMPLES - 1) // 4 + 1]
+    res["grad_peak_mem_mb_4s"] = _mem_mb(jax.jit(jax.grad(tracking_loss_fn(model, ts4))).lower(p0).compile())
+    res["grad_diffrax_peak_mem_mb_4s"] = _mem_mb(
+        jax.jit(jax.grad(tracking_loss_fn(model, ts4, adjoint=adj))).lower(p0).compile())
     res["memory_method"] = "XLA compiled.memory_analysis(): argument + output + temp buffers"
     log(f"gradient {res['grad_s']:.3f} s / forward {res['forward_s']:.3f} s = "
-        f"{res['grad_over_forward']:.2f}x; peak {res['grad_peak_mem_mb']:.1f} MB")
+        f"{res['grad_over_forward']:.2f}x (diffrax's adjoint {res['grad_diffrax_over_forward']:.2f}x); "
+        f"vs FD {res['grad_max_rel_err_vs_fd']:.1e}; peak {res['grad_peak_mem_mb']:.1f} MB")
     return res
 
 
@@ -466,20 +509,34 @@ All solvers use rtol = {res['rtol']:g}, atol = {res['atol']:g}.
 
 ## (b) Gradient, (c) memory
 
-| quantity | value |
-|---|---:|
-| one forward run (loss) [s] | {g['forward_s']:.3f} |
-| reverse-mode gradient w.r.t. all {len(jax.tree.leaves(preset()))} parameters [s] | {g['grad_s']:.3f} |
-| gradient / forward | {g['grad_over_forward']:.2f} |
-| peak memory of the gradient [MB] | {g['grad_peak_mem_mb']:.2f} |
-| peak memory of the gradient, 4 s run [MB] | {g['grad_peak_mem_mb_4s']:.2f} |
-| peak memory of the forward run [MB] | {g['forward_peak_mem_mb']:.2f} |
+| quantity | ours (`robotau_jax.adjoint`, simulate's default) | diffrax `RecursiveCheckpointAdjoint` |
+|---|---:|---:|
+| reverse-mode gradient w.r.t. all {len(jax.tree.leaves(preset()))} parameters [s] | {g['grad_s']:.3f} | {g['grad_diffrax_s']:.3f} |
+| gradient / one forward run ({g['forward_s']:.3f} s) | **{g['grad_over_forward']:.2f}** | {g['grad_diffrax_over_forward']:.2f} |
+| peak memory of the gradient, 16 s run [MB] | {g['grad_peak_mem_mb']:.2f} | {g['grad_diffrax_peak_mem_mb']:.2f} |
+| peak memory of the gradient, 4 s run [MB] | {g['grad_peak_mem_mb_4s']:.2f} | {g['grad_diffrax_peak_mem_mb_4s']:.2f} |
 
-Loss: mean squared link tracking error over the 16 s run, nominal parameters, adjoint
-`RecursiveCheckpointAdjoint(checkpoints={g['grad_checkpoints']})` (None: diffrax's default,
-O(√max_steps)). Memory: {g['memory_method']}. The solver's share is fixed at compile time by
-the number of checkpoints (set by max_steps), not by the run length; what grows between the 4 s
-and the 16 s run is the saved trajectory (samples × 21 states) and its cotangent.
+Peak memory of the forward run: {g['forward_peak_mem_mb']:.2f} MB. The two gradients differ by at most
+{g['grad_max_rel_diff_vs_diffrax']:.1e} (relative, over all parameters): the same derivative, of the
+discrete solution on the forward run's steps.
+
+The gradient is right: against central differences (relative step {FD_REL_STEP:g}) of the adaptive
+forward run, largest relative error {g['grad_max_rel_err_vs_fd']:.1e}:
+
+| parameter | gradient | central difference | without the step cap |
+|---|---:|---:|---:|
+{chr(10).join(f"| {n} | {v['grad']:.6e} | {v['fd']:.6e} | {g['grad_without_step_cap_vs_fd'][n]:.3e} |" for n, v in g['grad_vs_fd'].items())}
+
+The last column is the same gradient with the step cap removed (`dtmax=inf`): the adaptive
+controller then steps outside Tsit5's stability region of the ~1e3 rad/s belt modes now and
+then, which the solution survives (the modes carry nothing) but its derivative, taken on the
+fixed step sequence, does not (`robotau_jax/stability.py`). Earlier versions of this benchmark
+timed that gradient.
+
+Loss: mean squared link tracking error over the 16 s run, nominal parameters. Memory:
+{g['memory_method']}. Both are fixed at compile time by `max_steps` ({50_000}): ours stores one
+21-state per step (`max_steps × 21` doubles), diffrax's O(√max_steps) checkpoints
+(`checkpoints={g['grad_checkpoints']}`: its default); neither grows with the run length (4 s vs 16 s).
 """
     floors = []
     met = res["speedup_vs_lsoda"] >= 50.0
@@ -493,12 +550,12 @@ and the 16 s run is the saved trajectory (samples × 21 states) and its cotangen
         "uses the second core.")
     floors.append(
         f"* Gradient: {g['grad_over_forward']:.2f}x one forward run (floor 5x: "
-        f"{'met' if g['grad_over_forward'] <= 5 else 'not met'}). Where the time goes: "
-        "`python benchmarks/gradient_profile.py` (docs/gradient_profile.md) times the vector "
-        "field's JVP and VJP, a bare differentiated loop of Tsit5 steps, the solve with a "
-        "checkpoint at every step, and a prototype of the field on a coefficient array; "
-        "checkpointing is not the limit, the reverse of the small vector field and of the "
-        "Runge–Kutta step under XLA's per-kernel cost is.")
+        f"{'met' if g['grad_over_forward'] <= 5 else 'not met'}), against "
+        f"{g['grad_diffrax_over_forward']:.2f}x with diffrax's adjoint. What the hand-written "
+        "adjoint saves: JAX's reverse of diffrax's whole step (stage buffer, error estimate, "
+        "controller, dense output) and six per-stage cotangents of the 75 parameter leaves; what "
+        "it costs: the six stages recomputed and their state VJPs, and one vmapped parameter VJP "
+        "per 128 steps (`python benchmarks/gradient_profile.py`, docs/gradient_profile.md).")
     text += "\n## What limits what\n\n" + "\n".join(floors) + "\n"
     extra = res.get("notes")
     if extra:

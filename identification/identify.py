@@ -298,9 +298,12 @@ def _solver_functions(problem: "Problem", optimizer: str, rtol: float, atol: flo
 
         def step1(z, s, args):
             z2, s2, _ = solver.step(fn, z, args, {}, s, tags)
-            # "done" here: this step was accepted (see the stall test in _run)
+            # "done" here: this step was accepted (see the stall test in _run); also the size
+            # of the step LM will try next and how many it has rejected in a row
             accepted = s2.num_steps_since_acceptance == 0
-            return z2, s2, accepted, 0.5 * jnp.sum(s2.f_info.residual[:problem.m] ** 2)
+            proposal = jnp.max(jnp.abs(s2.y_eval - z2))
+            return (z2, s2, accepted, 0.5 * jnp.sum(s2.f_info.residual[:problem.m] ** 2),
+                    proposal, s2.num_steps_since_acceptance)
     elif optimizer == "optax":
         import optax
 
@@ -319,7 +322,7 @@ def _solver_functions(problem: "Problem", optimizer: str, rtol: float, atol: flo
             val, g = jax.value_and_grad(obj)(z, args)
             upd, ost = opt.update(g, ost, z)
             z2 = optax.apply_updates(z, upd)
-            return z2, (ost, val, val), jnp.asarray(True), val
+            return z2, (ost, val, val), jnp.asarray(True), val, jnp.asarray(jnp.inf), jnp.asarray(0)
     else:
         raise ValueError(f"unknown optimizer {optimizer!r}; use 'lm' or 'optax'")
     out = (eqx.filter_jit(eqx.filter_vmap(init1)), eqx.filter_jit(eqx.filter_vmap(step1)))
@@ -373,7 +376,7 @@ def _run(problem: Problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rto
     it = it0
     try:
         while it < max_iter and not np.all(done_at >= 0):
-            Zn, state, done, loss = step_v(Z, state, (C, scale))
+            Zn, state, done, loss, proposal, rejections = step_v(Z, state, (C, scale))
             Z = Zn
             it += 1
             accepted = np.asarray(done)
@@ -398,7 +401,11 @@ def _run(problem: Problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rto
                 moved = np.max(np.abs(recent - np.asarray(Z)[None]), axis=(0, 2))
                 # (moved > 0: some step in the window was accepted, so this is not a run of
                 # rejections far from the optimum)
-                done = (stalled & accepted) | ((moved <= XTOL) & (moved > 0))
+                # At the floor set by the simulation's own error (noiseless data) LM can also
+                # reject every step: once it has rejected STALL_ITERS in a row and the step it
+                # would try next is below XTOL, no step the simulation resolves lowers the cost.
+                floor = (np.asarray(rejections) >= STALL_ITERS) & (np.asarray(proposal) <= XTOL)
+                done = (stalled & accepted) | ((moved <= XTOL) & (moved > 0)) | floor
             else:
                 done = np.zeros_like(accepted)
             done_at = np.where((done_at < 0) & done, it, done_at)

@@ -371,7 +371,9 @@ def closed_loop(model, p: Params, setup: LoopSetup, *, adjoint=None, rtol: float
     Tolerances: Tsit5 at rtol = 1e-8 (not the simulator's 1e-6 default). Measured on the
     shipped recording: at 1e-6 the steps sit on Tsit5's stability limit of the belt modes and
     the forward-mode sensitivities (solved on the primal's steps) blow up, 10⁶× off finite
-    differences; at 1e-8 the steps are accuracy-limited and the sensitivities agree.
+    differences; at 1e-8 the steps are accuracy-limited and the sensitivities agree. (That
+    blow-up is what ``robotau_jax.stability``'s step cap, simulate's default since, removes at
+    any tolerance; the identification floors were measured at 1e-8 and it stays.)
     """
     ref = SampledReference(setup.ts, setup.ref_q, setup.ref_qd, jnp.zeros_like(setup.ref_q))
     pid = PID(p, ref, setup.kp, setup.ki, setup.kd, umax=setup.umax, kaw=setup.kaw, u_ff=setup.u_ff)

@@ -27,8 +27,8 @@ around the hold voltage. The voltage limit is inside the loop (the controllers c
 Gains are optimised as log-magnitudes (sign fixed from the initial design) with optax Adam,
 optionally after clipping the gradient's global norm (``clip``: ``optax.chain(
 optax.clip_by_global_norm(clip), optax.adam(lr))``, used for the full-state feedback);
-gradients by ``jax.grad`` through ``diffrax.diffeqsolve`` with its default
-``RecursiveCheckpointAdjoint``.
+gradients by ``jax.grad`` through :func:`robotau_jax.simulate.simulate` (its default adjoint,
+:mod:`robotau_jax.adjoint`, the same derivative as diffrax's ``RecursiveCheckpointAdjoint``).
 
 Controllers: ``pid``, ``state`` (the thesis's reduced-state feedback on θ1, θ̇1, θ2; its
 K1 row 2 + K2 = 100 is the baseline), ``fsf`` (full-state feedback on θ1, θ2, the link and

@@ -10,6 +10,8 @@ The public API is small on purpose; each concept has its own module:
     rigid_body   arm mass matrix, Coriolis, gravity (eq. 76)
     models       Lagrange (energy-consistent, default) and Thesis (eqs. 77-79 as written)
     simulate     diffrax integration, open loop or with a controller in the loop
+    stability    the step cap that keeps explicit steps inside the belt modes' stability region
+    adjoint      the reverse-mode derivative of the Tsit5 solve, written out step by step
     controllers  PID/PD, the thesis's state feedback, computed torque
     linearize    A, B and poles by jax.jacfwd
 """

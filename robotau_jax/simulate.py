@@ -11,7 +11,9 @@ state and the input. The input is either
 
 Solver, tolerances and adjoint were chosen by measurement (``benchmarks/solvers.py``, the
 table in the README): Tsit5 with a PID step-size controller at rtol = 1e-6, atol = 1e-8
-by default.
+by default, its step capped inside the stability region of the belt modes
+(:mod:`robotau_jax.stability`: without the cap the derivative of a long solve is garbage),
+differentiated in reverse mode by the hand-written :mod:`robotau_jax.adjoint`.
 
 Failures are never silent: with ``throw=True`` (default) a solve that hits ``max_steps`` or
 diverges raises an error naming the cause; with ``throw=False`` the result carries
@@ -27,7 +29,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from . import adjoint as _adjoint
 from .params import Params
+from .stability import max_stable_step
 
 
 class SimulationError(RuntimeError):
@@ -144,17 +148,24 @@ def simulate(
     atol: float = DEFAULT_ATOL,
     dt0: float | None = 1e-4,
     max_steps: int = DEFAULT_MAX_STEPS,
-    adjoint: diffrax.AbstractAdjoint | None = None,
+    adjoint: diffrax.AbstractAdjoint | _adjoint.DiscreteAdjoint | None = None,
     adaptive: bool = True,
+    dtmax: float | None = None,
     throw: bool = True,
 ) -> Trajectory:
     r"""Integrate ``dy/dt = model(params, y, u(t))`` from ``ts[0]`` and sample at ``ts``.
 
     Exactly one of ``input`` (open loop) and ``controller`` (closed loop) is given.
 
-    ``adjoint``: ``None`` picks diffrax's ``RecursiveCheckpointAdjoint`` (reverse mode with
-    bounded memory, for ``jax.grad``/optax); pass ``diffrax.ForwardMode()`` to differentiate
-    with ``jax.jacfwd`` or optimistix's least-squares solvers.
+    ``adjoint``: how ``jax.grad`` differentiates the solve. ``None`` picks
+    :class:`~robotau_jax.adjoint.DiscreteAdjoint` for Tsit5 (the same derivative as diffrax's
+    ``RecursiveCheckpointAdjoint``, several times cheaper; memory ``max_steps × ny``) and
+    ``RecursiveCheckpointAdjoint`` for other solvers; pass ``diffrax.ForwardMode()`` to
+    differentiate with ``jax.jacfwd`` or optimistix's least-squares solvers.
+
+    ``dtmax``: the largest step. ``None`` caps it inside the explicit solver's stability
+    region for the vector field's modes at the start (:func:`~robotau_jax.stability.max_stable_step`),
+    which the derivative of the solve needs; ``jnp.inf`` removes the cap.
 
     ``adaptive=False`` takes fixed steps of ``dt0``: the discrete solution is then a smooth
     function of the parameters, which is what finite-difference gradient checks need (an
@@ -165,7 +176,6 @@ def simulate(
     ts = jnp.asarray(ts, dtype=float)
     y0 = jnp.asarray(y0, dtype=float)
     solver = _default_solver() if solver is None else solver
-    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
 
     if controller is not None:
         x0 = jnp.asarray(controller.init_state(), dtype=float)
@@ -189,28 +199,40 @@ def simulate(
         args = (params, input)
         jumps = input.jump_times()
 
-    pid = diffrax.PIDController(rtol=rtol, atol=atol)
     if not adaptive:
         stepsize = diffrax.ConstantStepSize()
-    elif jumps is not None:
-        jumps = jnp.asarray(jumps)
-        stepsize = diffrax.ClipStepSizeController(pid, jump_ts=jumps)
     else:
-        stepsize = pid
+        if dtmax is None:
+            dtmax = max_stable_step(field, ts[0], state0, args, solver)
+        pid = diffrax.PIDController(rtol=rtol, atol=atol, dtmax=dtmax)
+        if jumps is not None:
+            stepsize = diffrax.ClipStepSizeController(pid, jump_ts=jnp.asarray(jumps))
+        else:
+            stepsize = pid
 
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(field), solver, t0=ts[0], t1=ts[-1], dt0=dt0, y0=state0, args=args,
-        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=stepsize, adjoint=adjoint,
-        max_steps=max_steps, throw=False,
-    )
-    ys, xs = sol.ys
-    ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(ys))
+    if adjoint is None:
+        adjoint = (_adjoint.DiscreteAdjoint() if type(solver) is diffrax.Tsit5
+                   else diffrax.RecursiveCheckpointAdjoint())
+    if isinstance(adjoint, _adjoint.DiscreteAdjoint):
+        if type(solver) is not diffrax.Tsit5:
+            raise ValueError(f"simulate: DiscreteAdjoint needs the Tsit5 solver, got {type(solver).__name__}")
+        ys_xs, result, num_steps = _adjoint.solve(
+            field, args, state0, ts, stepsize, dt0=dt0, max_steps=max_steps, block=adjoint.block)
+    else:
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(field), solver, t0=ts[0], t1=ts[-1], dt0=dt0, y0=state0, args=args,
+            saveat=diffrax.SaveAt(ts=ts), stepsize_controller=stepsize, adjoint=adjoint,
+            max_steps=max_steps, throw=False,
+        )
+        ys_xs, result, num_steps = sol.ys, sol.result, sol.stats["num_steps"]
+    ys, xs = ys_xs
+    ok = (result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(ys))
     if controller is not None:
         us = jax.vmap(lambda t, y, x: controller(t, y, x)[0])(ts, ys, xs)
     else:
         us = jax.vmap(input)(ts)
     if throw:
-        hit_limit = sol.result == diffrax.RESULTS.max_steps_reached
+        hit_limit = result == diffrax.RESULTS.max_steps_reached
         ys = eqx.error_if(
             ys, hit_limit,
             f"simulate: the solver hit its step limit (max_steps={max_steps}) before the end "
@@ -220,7 +242,7 @@ def simulate(
             ys, ~ok,
             "simulate: the solve failed (non-finite state or solver error); check the parameters "
             "and the input for non-physical values.")
-    return Trajectory(ts=ts, ys=ys, us=us, xs=xs, ok=ok, num_steps=sol.stats["num_steps"])
+    return Trajectory(ts=ts, ys=ys, us=us, xs=xs, ok=ok, num_steps=num_steps)
 
 
 def run_checked(fn, *args, **kwargs):
