@@ -498,8 +498,9 @@ All solvers use rtol = {res['rtol']:g}, atol = {res['atol']:g}.
 * Matched accuracy: the last column is the largest link-position error against DOP853 at
   rtol = 1e-10, atol = 1e-12, on the first two members.
 * The diffrax batch is one ODE of shape (B, 21): the model and the PID are `jax.vmap`ped inside
-  the vector field, and one step-size sequence (the worst member's error norm) serves all
-  members: {res['diffrax_steps']} steps. Compile time ({res['diffrax_compile_s']:.1f} s) is
+  the vector field, and one step-size sequence (the worst member's error norm, capped at the
+  stiffest member's stable step as `simulate` caps each solve) serves all members:
+  {res['diffrax_steps']} steps. Compile time ({res['diffrax_compile_s']:.1f} s) is
   excluded. {res['devices']} JAX device(s).
 * The per-member vmap (each member its own step size, as `robotau sweep` needs to mark a failing
   member without touching the others) is slower on CPU: `vmap` of diffrax's `while_loop`

@@ -17,9 +17,9 @@ made the reverse-mode gradient 1e80 against a finite-difference 1e-7
 
 The remedy is a cap on the step: ``h ≤ safety · h_stable`` with h_stable the largest h with
 ``|R(hλ)| ≤ 1`` for every decaying eigenvalue λ of the vector field's Jacobian at the start
-(rounded down to a power of 2^(1/8), see :func:`max_stable_step`). It costs few steps: the
-controller no longer rejects steps at the edge (bench task, 16 s: 8368 steps without it;
-with a cap of 0.97/0.92/0.87 × h_stable, 7997/8210/8568).
+(rounded down to a power of 2^(1/8), see :func:`max_stable_step`). It costs no steps on the
+bench's 16 s task: 8368 either way, 8358 accepted and 10 rejected with the cap (1.953 ms),
+7776 accepted and 592 rejected at the edge without it (a scratch run, not kept).
 
 Eigenvalues with Re λ ≥ 0 (growing modes, or undamped ones) are left out: the exact
 solution does not decay there either. Along rays close to the imaginary axis the region's
