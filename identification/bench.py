@@ -94,24 +94,17 @@ def solve_batch(model, batched: Params, ts, *, rtol=RTOL, atol=ATOL, max_steps=5
     y0 = jax.vmap(lambda p: static_equilibrium(model, p, S.TRACK_Q0)[0])(batched)
     b = y0.shape[0]
 
-    def field(t, s, args):
-        p, c = args
-        y, x = s
-
-        def one(p, c, y, x):
-            u, dx = c(t, y, x)
-            return model(p, y, u), dx
-
-        return jax.vmap(one)(p, c, y, x)
-
-    def one_field(t, s, args):
+    def one(t, s, args):                     # one member's closed loop
         p, c = args
         u, dx = c(t, s[0], s[1])
         return model(p, s[0], u), dx
 
+    def field(t, s, args):
+        return jax.vmap(one, in_axes=(None, 0, 0))(t, s, args)
+
     # simulate's default step cap (robotau_jax.stability), for the stiffest member
-    dtmax = jnp.min(jax.vmap(lambda p, c, y: max_stable_step(one_field, ts[0], (y, jnp.zeros(3)), (p, c),
-                                                             diffrax.Tsit5()))(batched, ctrl, y0))
+    dtmax = jnp.min(jax.vmap(lambda a, y: max_stable_step(one, ts[0], (y, jnp.zeros(3)), a, diffrax.Tsit5()))(
+        (batched, ctrl), y0))
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field), diffrax.Tsit5(), t0=ts[0], t1=ts[-1], dt0=1e-4,
         y0=(y0, jnp.zeros((b, 3))), args=(batched, ctrl), saveat=diffrax.SaveAt(ts=ts),

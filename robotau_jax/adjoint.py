@@ -24,7 +24,7 @@ A sample at ``t = t_n + θh`` is ``y_n + h·Σ_i b_i(θ)·F_i`` (Tsit5's 5th-ord
 i = 1 … 7, F_7 = f(t_{n+1}, y_{n+1}), which is the next step's F_1: its cotangent is added
 there). The stages are recomputed from the stored y_n; the state part of each stage's
 VJP is taken at once, the parameter part ``Σ (∂f/∂θ)ᵀ·F̄_i`` is deferred and taken for
-``block`` steps at a time by one vmapped VJP, so that the parameter leaves' cotangents are
+``BLOCK`` steps at a time by one vmapped VJP, so that the parameter leaves' cotangents are
 summed once per block instead of six times per step.
 
 Restrictions (``simulate`` falls back to diffrax's adjoint otherwise): Tsit5, and no
@@ -62,16 +62,14 @@ def _dense_weights(t):
     return jnp.stack([b1, b2, b3, b4, b5, b6, b7])
 
 
+BLOCK = 128   # steps whose parameter cotangents are taken together (32 to 512 measured alike)
+
+
 class DiscreteAdjoint(eqx.Module):
-    """Marker for :func:`robotau_jax.simulate.simulate`: reverse mode by :func:`solve`.
-
-    ``block``: steps whose parameter cotangents are taken together (memory ``6·block·ny``).
-    """
-
-    block: int = eqx.field(static=True, default=128)
+    """Marker for :func:`robotau_jax.simulate.simulate`: reverse mode by :func:`solve`."""
 
 
-def solve(field, args, state0, ts, stepsize_controller, *, dt0, max_steps: int, block: int = 128):
+def solve(field, args, state0, ts, stepsize_controller, *, dt0, max_steps: int):
     """Tsit5 solve of ``field(t, state, args)`` saved at ``ts``, reverse-differentiable by hand.
 
     Returns ``(ys, result, num_steps)`` like the parts of a diffrax solution that
@@ -116,7 +114,7 @@ def solve(field, args, state0, ts, stepsize_controller, *, dt0, max_steps: int, 
         jump_ts = getattr(eqx.combine(ctl, ctl_static), "jump_ts", None)
         ybar = jax.vmap(lambda y: ravel_pytree(y)[0])(cot[0])
         dbar, y0bar = _backward(lambda t, y, d: f(t, y, d, other), d, ravel_pytree(y0)[0], ts,
-                                tstep, ystep, n, ybar, block, jump_ts)
+                                tstep, ystep, n, ybar, jump_ts)
         return dbar, _no_cotangent(other), unravel(y0bar), jnp.zeros_like(ts), _no_cotangent(ctl)
 
     core.defvjp(core_fwd, core_bwd)
@@ -132,7 +130,7 @@ def _no_cotangent(tree):
     return jax.tree.map(zero, tree)
 
 
-def _backward(f, d, y0, ts, tstep, ystep, n, ybar, block, jump_ts):
+def _backward(f, d, y0, ts, tstep, ystep, n, ybar, jump_ts):
     """(∂L/∂d, ∂L/∂y0) by the reverse sweep described in the module docstring.
 
     ``ystep`` (max_steps, ny): the state after each step; everything here is flat.
@@ -198,7 +196,7 @@ def _backward(f, d, y0, ts, tstep, ystep, n, ybar, block, jump_ts):
 
     def step(k, carry, b):
         lam, pend, buf = carry
-        i = b * block + k
+        i = b * BLOCK + k
         valid = i < n
         m = jnp.maximum(n - 1 - i, 0)
         t0 = tk[m]
@@ -239,11 +237,11 @@ def _backward(f, d, y0, ts, tstep, ystep, n, ybar, block, jump_ts):
 
     def one_block(b, carry):
         lam, dbar, pend = carry
-        buf = (jnp.zeros(rows * block), jnp.zeros((rows * block, ny)), jnp.zeros((rows * block, ny)))
-        lam, pend, buf = jax.lax.fori_loop(0, block, lambda k, c: step(k, c, b), (lam, pend, buf))
+        buf = (jnp.zeros(rows * BLOCK), jnp.zeros((rows * BLOCK, ny)), jnp.zeros((rows * BLOCK, ny)))
+        lam, pend, buf = jax.lax.fori_loop(0, BLOCK, lambda k, c: step(k, c, b), (lam, pend, buf))
         return lam, jax.tree.map(jnp.add, dbar, param_grad(*buf)), pend
 
-    n_blocks = (n + block - 1) // block
+    n_blocks = (n + BLOCK - 1) // BLOCK
     lam, dbar, _ = jax.lax.fori_loop(0, n_blocks, one_block, (lam, dbar, pend))
     return dbar, lam
 

@@ -217,7 +217,7 @@ def simulate(
         if type(solver) is not diffrax.Tsit5:
             raise ValueError(f"simulate: DiscreteAdjoint needs the Tsit5 solver, got {type(solver).__name__}")
         ys_xs, result, num_steps = _adjoint.solve(
-            field, args, state0, ts, stepsize, dt0=dt0, max_steps=max_steps, block=adjoint.block)
+            field, args, state0, ts, stepsize, dt0=dt0, max_steps=max_steps)
     else:
         sol = diffrax.diffeqsolve(
             diffrax.ODETerm(field), solver, t0=ts[0], t1=ts[-1], dt0=dt0, y0=state0, args=args,
