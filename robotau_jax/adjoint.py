@@ -49,17 +49,14 @@ _B = np.asarray(_TAB.b_sol, dtype=float)[:6]
 _C = np.concatenate([[0.0], np.asarray(_TAB.c, dtype=float)])  # stage times, 7
 
 
-def _dense_weights(t):
-    """Tsit5's dense-output weights b_i(θ), i = 1..7 (as diffrax's ``_Tsit5Interpolation``)."""
-    b1 = (-1.0530884977290216 * t * (t - 1.3299890189751412)
-          * (t**2 - 1.4364028541716351 * t + 0.7139816917074209))
-    b2 = 0.1017 * t**2 * (t**2 - 2.1966568338249754 * t + 1.2949852507374631)
-    b3 = 2.490627285651252793 * t**2 * (t**2 - 2.38535645472061657 * t + 1.57803468208092486)
-    b4 = -16.54810288924490272 * (t - 1.21712927295533244) * (t - 0.61620406037800089) * t**2
-    b5 = 47.37952196281928122 * (t - 1.203071208372362603) * (t - 0.658047292653547382) * t**2
-    b6 = -34.87065786149660974 * (t - 1.2) * (t - 0.666666666666666667) * t**2
-    b7 = 2.5 * (t - 1) * (t - 0.6) * t**2
-    return jnp.stack([b1, b2, b3, b4, b5, b6, b7])
+def _dense_weights(theta):
+    """Tsit5's dense-output weights b_i(θ), i = 1..7, from diffrax's own interpolation.
+
+    Its ``y0 + Σ_i b_i(θ)·k_i`` with y0 = 0 and k = I reads the weights off directly.
+    """
+    interp = diffrax.Tsit5.interpolation_cls(t0=0.0, t1=1.0, y0=jnp.zeros(7), y1=jnp.zeros(7),
+                                             k=jnp.eye(7))
+    return jax.vmap(interp.evaluate)(theta).T
 
 
 BLOCK = 128   # steps whose parameter cotangents are taken together (32 to 512 measured alike)
@@ -151,10 +148,7 @@ def _backward(f, d, y0, ts, tstep, ystep, n, ybar, jump_ts):
         ends = tstep
     te = jnp.concatenate([ts[:1], ends])                  # te[m+1]: where step m really ended
 
-    yks = jnp.concatenate([y0[None], ystep])              # y_0 … y_N (a select instead is slower)
-
-    def yk(m):
-        return yks[m]
+    yk = jnp.concatenate([y0[None], ystep])               # y_0 … y_N (a select instead is slower)
 
     # the step of each sample: the first n with t_{n+1} ≥ t_sample; its dense-output weights
     s = jnp.clip(jnp.searchsorted(tstep, ts, side="left"), 0, jnp.maximum(n - 1, 0))
@@ -189,9 +183,9 @@ def _backward(f, d, y0, ts, tstep, ystep, n, ybar, jump_ts):
     else:
         # F_7 of the last step, at (t_N, y_N), belongs to no later step
         ys_last, w_last = samples_of(n - 1)
-        _, vjp = state_vjp(te[n], yk(n))
+        _, vjp = state_vjp(te[n], yk[n])
         lam = vjp(w_last[6])[0]
-        dbar = param_grad(te[n][None], yk(n)[None], w_last[6][None])
+        dbar = param_grad(te[n][None], yk[n][None], w_last[6][None])
         pend = (ys_last, w_last)
 
     def step(k, carry, b):
@@ -201,15 +195,15 @@ def _backward(f, d, y0, ts, tstep, ystep, n, ybar, jump_ts):
         m = jnp.maximum(n - 1 - i, 0)
         t0 = tk[m]
         h = jnp.where(valid, te[m + 1] - t0, 0.0)
-        y = yk(m)
+        y = yk[m]
         ysum, wm = pend                                   # samples of step m, gathered last step
         ys_prev, w_prev = samples_of(jnp.where(valid, m - 1, -1))
         t_stage = t0 + jnp.asarray(_C) * h                # as diffrax: t0 + c_i·(t1 − t0)
         extra_t, extra_y, extra_u = [], [], []
         if jumps:                                         # F_7 = f(t_1−, y_{m+1}) on its own
-            _, v7 = state_vjp(t_stage[6], yk(m + 1))
+            _, v7 = state_vjp(t_stage[6], yk[m + 1])
             lam = lam + v7(wm[6])[0]
-            extra_t, extra_y, extra_u = [t_stage[6]], [yk(m + 1)], [wm[6]]
+            extra_t, extra_y, extra_u = [t_stage[6]], [yk[m + 1]], [wm[6]]
         fs, vjps, stages = [], [], []
         for j in range(6):
             yj = y
