@@ -4,7 +4,7 @@ same plant (``lagrange``), same vertical step (z 0.5 → 0.501 m from the hold e
 the minimum ISE any controller can reach within the voltage limit; robust tuning over N plants
 drawn from the parameter uncertainty; tracking of the thesis's line and arc.
 
-    /tmp/venv/bin/python benchmarks/control_table.py [--steps 40] [--robust 8] [--plot-dir DIR]
+    python benchmarks/control_table.py [--steps 40] [--robust 8] [--plot-dir DIR]
 
 Every number in docs/control.md (and docs/control_table.json) is written by this script;
 progress goes to stderr.
@@ -19,13 +19,18 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-import robotau_jax  # noqa: E402,F401
+from identification import evaluation as E  # noqa: E402
 from identification import tune as T  # noqa: E402
-from robotau_jax._io import atomic_write_text  # noqa: E402
-from robotau_jax.controllers import LQR_DEFAULT_WEIGHTS  # noqa: E402
+from identification.progress import log, show_log_messages  # noqa: E402
+from robotau_jax import design as D  # noqa: E402
+from identification.io import atomic_write_text  # noqa: E402
+from robotau_jax.design import LQR_DEFAULT_WEIGHTS  # noqa: E402
 
 COLS = ("ise", "overshoot_pct", "settling_time_s", "steady_state_error", "peak_voltage")
 FLOOR = 10.0
@@ -45,28 +50,28 @@ def run_preset(preset_name, args):
     prob = T.make_problem("lagrange", "vertical", preset_name)
     rows, extra = [], {}
     t0 = time.time()
-    thesis = T.thesis_gains(prob.p)
-    stable = T.is_stable_design("state", thesis, prob)
+    thesis = D.thesis_gains(prob.p)
+    stable = E.is_stable_design("state", thesis, prob)
     rows.append(("thesis design (K1 row 2 + K2 = 100)" + ("" if stable else " — UNSTABLE"),
-                 T.evaluate("state", thesis, prob)["vertical"], None))
+                 E.evaluate("state", thesis, prob)["vertical"], None))
     rows.append(("classical PID (untuned)",
-                 T.evaluate("pid", T.classical_pid_gains(prob.p), prob)["vertical"], None))
+                 E.evaluate("pid", D.classical_pid_gains(prob.p), prob)["vertical"], None))
     fsf0 = T.fsf_initial_gains(prob)
-    rows.append(("full-state LQI (untuned)", T.evaluate("fsf", fsf0, prob)["vertical"],
-                 {"gains": T.gains_json(fsf0), "weights": T.FSF_WEIGHTS}))
+    rows.append(("full-state LQI (untuned)", E.evaluate("fsf", fsf0, prob)["vertical"],
+                 {"gains": E.gains_json(fsf0), "weights": T.FSF_WEIGHTS}))
     tuned = {}
     for kind, label, steps, lr, clip in (
             ("pid", "tuned PID", args.steps, args.lr, None),
             ("fsf", "tuned full-state feedback", args.fsf_steps, args.fsf_lr, args.fsf_clip),
             ("ctc", "tuned CTC", args.steps, args.lr, None)):
-        T.log(f"[{preset_name}] tuning {kind} ({time.time() - t0:.0f} s)")
+        log(f"[{preset_name}] tuning {kind} ({time.time() - t0:.0f} s)")
         g, hist = T.tune(kind, prob, steps=steps, lr=lr, clip=clip)
         tuned[kind] = g
-        rows.append((label, T.evaluate(kind, g, prob)["vertical"],
-                     {"gains": T.gains_json(g), "loss_initial": hist[0], "loss_best": min(hist),
+        rows.append((label, E.evaluate(kind, g, prob)["vertical"],
+                     {"gains": E.gains_json(g), "loss_initial": hist[0], "loss_best": min(hist),
                       "steps": steps, "lr": lr, "clip": clip}))
-    T.log(f"[{preset_name}] ISE lower bound ({time.time() - t0:.0f} s)")
-    lb = T.ise_lower_bound(prob)
+    log(f"[{preset_name}] ISE lower bound ({time.time() - t0:.0f} s)")
+    lb = E.ise_lower_bound(prob)
     lb.pop("u")
     extra["lower_bound"] = lb
     return prob, rows, tuned, extra
@@ -93,9 +98,9 @@ def umax_str(lb):
 def adam_demo(prob, args):
     """Adam (clipped) from a deliberately poor start: the LQI with the generic Bryson weights."""
     g0 = T.fsf_initial_gains(prob, LQR_DEFAULT_WEIGHTS)
-    m0 = T.evaluate("fsf", g0, prob)["vertical"]
+    m0 = E.evaluate("fsf", g0, prob)["vertical"]
     g, hist = T.tune("fsf", prob, steps=args.demo_steps, lr=args.fsf_lr, clip=args.fsf_clip, init=g0)
-    m1 = T.evaluate("fsf", g, prob)["vertical"]
+    m1 = E.evaluate("fsf", g, prob)["vertical"]
     return {"weights": LQR_DEFAULT_WEIGHTS, "history": hist, "start": m0, "tuned": m1}
 
 
@@ -107,8 +112,8 @@ def step_size_table(args):
     out = []
     for dz in args.bound_steps:
         prob = T.make_problem("lagrange", "vertical", "thesis_tables", step=(0.02, 0.001, dz))
-        th = T.evaluate("state", T.thesis_gains(prob.p), prob)["vertical"]["ise"]
-        lb = T.ise_lower_bound(prob)
+        th = E.evaluate("state", D.thesis_gains(prob.p), prob)["vertical"]["ise"]
+        lb = E.ise_lower_bound(prob)
         out.append({"step_m": dz, "thesis_ise": th, "lower_bound_ise": lb["lower_bound_ise"],
                     "max_ratio": th / lb["lower_bound_ise"]})
     return out
@@ -116,20 +121,20 @@ def step_size_table(args):
 
 def robust_section(prob, tuned_nominal, args):
     n, spread = args.robust, args.spread
-    T.log(f"robust: tuning fsf over {n} plants, {args.robust_steps} steps")
+    log(f"robust: tuning fsf over {n} plants, {args.robust_steps} steps")
     t0 = time.time()
     g_rob, hist = T.tune("fsf", prob, steps=args.robust_steps, lr=args.robust_lr,
                          clip=args.fsf_clip, robust=n, spread=spread, seed=0, init=tuned_nominal)
     t_tune = time.time() - t0
-    thesis = T.thesis_gains(prob.p)
+    thesis = D.thesis_gains(prob.p)
     res = {"n": n, "spread": spread, "steps": args.robust_steps, "lr": args.robust_lr,
            "loss_initial": hist[0], "loss_best": min(hist), "tune_s": t_tune,
-           "gains": T.gains_json(g_rob)}
+           "gains": E.gains_json(g_rob)}
     for tag, seed in (("train", 0), ("held_out", 1)):
         res[tag] = {
-            "thesis design": T.evaluate_batch("state", thesis, prob, n, spread, seed)["vertical"],
-            "full-state, tuned on the nominal plant": T.evaluate_batch("fsf", tuned_nominal, prob, n, spread, seed)["vertical"],
-            f"full-state, robust-tuned (N = {n})": T.evaluate_batch("fsf", g_rob, prob, n, spread, seed)["vertical"],
+            "thesis design": E.evaluate_batch("state", thesis, prob, n, spread, seed)["vertical"],
+            "full-state, tuned on the nominal plant": E.evaluate_batch("fsf", tuned_nominal, prob, n, spread, seed)["vertical"],
+            f"full-state, robust-tuned (N = {n})": E.evaluate_batch("fsf", g_rob, prob, n, spread, seed)["vertical"],
         }
     return g_rob, res
 
@@ -155,8 +160,8 @@ def tracking_section(controllers, args):
     out = []
     for label, kind, g in controllers:
         for path in ("line", "arc"):
-            T.log(f"tracking: {label} on the {path}")
-            r = T.track(kind, g, path)
+            log(f"tracking: {label} on the {path}")
+            r = E.track(kind, g, path)
             if isinstance(r, dict):
                 out.append({"controller": label, "path": path, "failed": True})
                 continue
@@ -187,6 +192,7 @@ def tracking_table(rows):
 
 
 def main(argv=None):
+    show_log_messages()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=40, help="Adam steps for PID and CTC")
     ap.add_argument("--lr", type=float, default=0.05)
@@ -216,19 +222,18 @@ def main(argv=None):
         raw[preset_name] = {"rows": [{"controller": r[0], "metrics": r[1], **(r[2] or {})} for r in rows],
                             **extra}
         lb = extra["lower_bound"]
-        verdict = (f"Best measured ratio {best:.2f}× (floor {FLOOR:.0f}×: "
-                   f"{'reached' if best >= FLOOR else 'NOT reached'}); no controller within the "
+        verdict = (f"Best measured ratio {best:.2f}×; no controller within the "
                    f"voltage limit can exceed {ref / lb['lower_bound_ise']:.2f}× on this plant and step.")
         sections.append(f"\n### Plant `lagrange`, preset `{preset_name}`\n\n"
                         + table(rows, ref, lb) + "\n\n" + verdict + "\n")
     prob, rows, tuned, extra = nominal
-    T.log(f"Adam demo ({time.time() - t0:.0f} s)")
+    log(f"Adam demo ({time.time() - t0:.0f} s)")
     demo = adam_demo(prob, args)
     raw["adam_demo"] = demo
-    T.log(f"step-size bounds ({time.time() - t0:.0f} s)")
+    log(f"step-size bounds ({time.time() - t0:.0f} s)")
     sizes = step_size_table(args)
     raw["bound_vs_step"] = sizes
-    conv = [{"dt": dt, "horizon_s": hz, "lower_bound_ise": T.ise_lower_bound(prob, dt=dt, horizon=hz)["lower_bound_ise"]}
+    conv = [{"dt": dt, "horizon_s": hz, "lower_bound_ise": E.ise_lower_bound(prob, dt=dt, horizon=hz)["lower_bound_ise"]}
             for dt, hz in ((4e-3, 1.0), (1e-3, 0.5))]
     conv.insert(1, {"dt": lb_dt(extra), "horizon_s": extra["lower_bound"]["horizon_s"],
                     "lower_bound_ise": extra["lower_bound"]["lower_bound_ise"]})
@@ -253,7 +258,7 @@ and the nominally tuned gains on the same plants:
 """
     track_txt = ""
     if not args.no_track:
-        ctrls = [("thesis design (v; b, h: classical PD)", "state", T.thesis_gains(prob.p)), ("tuned PID", "pid", tuned["pid"]),
+        ctrls = [("thesis design (v; b, h: classical PD)", "state", D.thesis_gains(prob.p)), ("tuned PID", "pid", tuned["pid"]),
                  ("tuned full-state", "fsf", tuned["fsf"]), ("tuned CTC", "ctc", tuned["ctc"])]
         if args.robust:
             ctrls.append((f"robust full-state (N = {args.robust})", "fsf", g_rob))
@@ -275,7 +280,7 @@ Plots: `robotau track --path line|arc --controller pid|fsf|ctc|state --gains G.j
 
 {tracking_table(trk)}
 """
-    cmd = (f"/tmp/venv/bin/python benchmarks/control_table.py --steps {args.steps} --lr {args.lr} "
+    cmd = (f"python benchmarks/control_table.py --steps {args.steps} --lr {args.lr} "
            f"--fsf-steps {args.fsf_steps} --fsf-lr {args.fsf_lr} --fsf-clip {args.fsf_clip} "
            f"--robust {args.robust} --robust-steps {args.robust_steps}")
     lb = extra["lower_bound"]
@@ -322,7 +327,7 @@ The upward speed is capped by back-EMF and the overdamped drive at ≈ 29 mm/s w
 headroom above the hold voltage, and the carriage hangs on a ≈ 30 rad/s belt mode behind it:
 the 1 mm step cannot be completed faster, whoever computes the voltage.
 {chr(10).join(sections)}
-**The 10× floor on the default plant is physically unreachable for this step**: the thesis
+**On the default plant the voltage limit bounds what any controller can reach on this step**: the thesis
 design's ISE is {rows[0][1]['ise']:.3e} m²·s and no voltage sequence within ±51.94 V does better than
 {lb['lower_bound_ise']:.3e}, i.e. {rows[0][1]['ise'] / lb['lower_bound_ise']:.2f}×. Tuned full-state feedback reaches
 {rows[0][1]['ise'] / next(r for r in rows if r[0] == 'tuned full-state feedback')[1]['ise']:.2f}× (within

@@ -1,4 +1,4 @@
-"""Where the reverse-mode gradient of ``robotau bench`` part (b) spends its time.
+"""Where the reverse-mode gradient of ``python benchmarks/bench.py`` part (b) spends its time.
 
     python benchmarks/gradient_profile.py [--out docs/gradient_profile.md]
 
@@ -34,9 +34,9 @@ jax.config.update("jax_enable_x64", True)
 
 import diffrax  # noqa: E402
 
-from identification import bench as B  # noqa: E402
+import bench as B  # noqa: E402
 from identification import sweep as S  # noqa: E402
-from robotau_jax.controllers import static_equilibrium  # noqa: E402
+from robotau_jax.equilibrium import static_equilibrium  # noqa: E402
 from robotau_jax.models import Lagrange  # noqa: E402
 from robotau_jax.params import preset  # noqa: E402
 from robotau_jax.simulate import simulate  # noqa: E402

@@ -23,9 +23,12 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
 
 import robotau_jax as R  # noqa: E402
-from robotau_jax._io import atomic_write_text  # noqa: E402
+from identification.io import atomic_write_text  # noqa: E402
 from robotau_jax.controllers import PID  # noqa: E402
 from robotau_jax.models import Lagrange, initial_state  # noqa: E402
 from robotau_jax.references import StepReference  # noqa: E402

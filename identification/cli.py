@@ -19,7 +19,7 @@ COMMAND_MODULES = (
     "control",      # place, tune, track
     "identify",     # record, identify, validate
     "emps",         # emps
-    "sweep",        # sweep, bench
+    "sweep",        # sweep
     "demo",         # demo
 )
 
@@ -30,36 +30,12 @@ class CLIError(Exception):
 
 def emit(args, obj: dict, text: str | None = None) -> None:
     """Print the result: exactly one JSON object with ``--json``, else readable text."""
-    obj = _finite(obj)
+    from identification.io import json_text
+
     if getattr(args, "json", False):
-        print(json.dumps(obj, default=_jsonable, allow_nan=False))
+        print(json_text(obj, indent=None))
     else:
-        print(text if text is not None else json.dumps(obj, indent=2, default=_jsonable))
-
-
-def _finite(o):
-    """inf/NaN are not JSON: report them as null (e.g. a response that never settles)."""
-    import math
-
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
-    if hasattr(o, "tolist") and not isinstance(o, (str, bytes)):
-        return _finite(o.tolist())
-    return o
-
-
-def _jsonable(o):
-    import numpy as np
-
-    if isinstance(o, (np.generic,)):
-        return o.item()
-    if hasattr(o, "tolist"):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o)}")
+        print(text if text is not None else json_text(obj))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -71,17 +47,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
-        try:
-            mod = importlib.import_module(f"identification.commands.{name}")
-        except ModuleNotFoundError as e:
-            if e.name == f"identification.commands.{name}":
-                continue  # topic not built yet
-            raise
-        mod.register(sub, parent)
+        importlib.import_module(f"identification.commands.{name}").register(sub, parent)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    import jax
+
+    # identification and gradient checks need float64; everything here is SI and double precision
+    jax.config.update("jax_enable_x64", True)
+    from identification.progress import show_log_messages
+
+    show_log_messages()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -41,11 +41,16 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from robotau_jax import metrics
-from robotau_jax.controllers import PID, hold_voltage, motor_to_link_ratio, static_equilibrium
-from robotau_jax.models.layout import LINK, MOTOR, N_Q
+from robotau_jax.controllers import PID
+from robotau_jax.drive import motor_to_link_ratio
+from robotau_jax.equilibrium import hold_voltage, static_equilibrium
+from robotau_jax.inputs import ConstantInput, SampledInput, joint_index
+from robotau_jax.layout import LINK, MOTOR, N_Q, OPERATING_POINT
 from robotau_jax.params import PARAM_NAMES, Params
-from robotau_jax.references import Reference, StepReference
-from robotau_jax.simulate import ConstantInput, SampledInput, joint_index, simulate
+from robotau_jax.references import CosineReference, StepReference
+from robotau_jax.simulate import simulate
+
+from .progress import progress_bar as _bar
 
 BATCH_AXIS = "batch"
 
@@ -68,31 +73,31 @@ def parse_param(text: str, *, need_n: bool = True) -> ParamSpec:
     """Parse ``NAME=LO:HI:N``; errors name the offending part and list the valid names."""
     m = _SPEC.match(text)
     if not m:
-        raise ValueError(f"--param {text!r}: expected NAME=LO:HI:N (e.g. KT2v=1e4:4e4:5)")
+        raise ValueError(f"parameter spec {text!r}: expected NAME=LO:HI:N (e.g. KT2v=1e4:4e4:5)")
     name, lo_s, hi_s, n_s = m.groups()
     if name not in PARAM_NAMES:
-        raise ValueError(f"--param {text!r}: unknown parameter {name!r}. "
+        raise ValueError(f"parameter spec {text!r}: unknown parameter {name!r}. "
                          f"Valid names: {', '.join(PARAM_NAMES)}")
     try:
         lo, hi = float(lo_s), float(hi_s)
     except ValueError:
-        raise ValueError(f"--param {text!r}: LO and HI must be numbers") from None
+        raise ValueError(f"parameter spec {text!r}: LO and HI must be numbers") from None
     if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise ValueError(f"--param {text!r}: LO and HI must be finite")
+        raise ValueError(f"parameter spec {text!r}: LO and HI must be finite")
     if lo > hi:
-        raise ValueError(f"--param {text!r}: LO ({lo:g}) is above HI ({hi:g})")
+        raise ValueError(f"parameter spec {text!r}: LO ({lo:g}) is above HI ({hi:g})")
     n = None
     if n_s is not None:
         try:
             n = int(n_s)
         except ValueError:
-            raise ValueError(f"--param {text!r}: N must be an integer, got {n_s!r}") from None
+            raise ValueError(f"parameter spec {text!r}: N must be an integer, got {n_s!r}") from None
         if n < 1:
-            raise ValueError(f"--param {text!r}: N must be at least 1")
+            raise ValueError(f"parameter spec {text!r}: N must be at least 1")
         if n == 1 and lo != hi:
-            raise ValueError(f"--param {text!r}: N = 1 needs LO == HI")
+            raise ValueError(f"parameter spec {text!r}: N = 1 needs LO == HI")
     elif need_n:
-        raise ValueError(f"--param {text!r}: missing N (NAME=LO:HI:N); only --samples draws "
+        raise ValueError(f"parameter spec {text!r}: missing N (NAME=LO:HI:N); only random samples draw "
                          "take NAME=LO:HI")
     return ParamSpec(name, lo, hi, n)
 
@@ -223,22 +228,17 @@ def evaluate(member_fn: Callable[[Params], dict], batched: Params, *, chunk_size
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 
-def progress_bar(label: str = "sweep", stream=None, width: int = 30):
-    """A text progress bar for :func:`evaluate` (on stderr by default)."""
-    import sys
-    import time
-
-    stream = sys.stderr if stream is None else stream
-    t0 = time.perf_counter()
+def progress_bar(label: str = "sweep"):
+    """A ``progress(done, total)`` callback for :func:`evaluate`, drawn by tqdm on stderr."""
+    bar = None
 
     def update(done: int, total: int) -> None:
-        frac = done / total
-        bar = "#" * int(round(width * frac))
-        el = time.perf_counter() - t0
-        stream.write(f"\r{label} [{bar:<{width}}] {done}/{total} {el:6.1f}s")
+        nonlocal bar
+        if bar is None:
+            bar = _bar(total, label, unit="member")
+        bar.update(done - bar.n)
         if done >= total:
-            stream.write("\n")
-        stream.flush()
+            bar.close()
 
     return update
 
@@ -259,23 +259,8 @@ def _mark(metrics: dict, traj) -> dict:
 
 
 # --- scenarios: member functions for the CLI, the tests and the benchmark -------------------
-class CosineReference(Reference):
-    r"""Out-and-back reference ``q(t) = q0 + Δ·(1 − cos(2πt/T))/2``: at rest at t = 0 and T."""
-
-    q0: jnp.ndarray
-    dq: jnp.ndarray
-    period: float = 16.0
-
-    def __call__(self, t):
-        w = 2.0 * jnp.pi / self.period
-        q = self.q0 + self.dq * 0.5 * (1.0 - jnp.cos(w * t))
-        qd = self.dq * (0.5 * w) * jnp.sin(w * t)
-        qdd = self.dq * (0.5 * w * w) * jnp.cos(w * t)
-        return q, qd, qdd
-
-
 # The tracking task of the sweep's ``--controller pid-track`` and of ``robotau bench``.
-TRACK_Q0 = (math.pi / 2, 0.5, 0.5)        # θ [rad], r [m], z [m]: mid-workspace
+TRACK_Q0 = OPERATING_POINT              # θ [rad], r [m], z [m]: mid-workspace
 TRACK_DQ = (0.3, 0.05, 0.05)              # out-and-back amplitude
 TRACK_T = 16.0                            # [s], the thesis's trajectory time (Apêndice E)
 PID_KP = (1000.0, 20000.0, 20000.0)       # [V/rad], [V/m], [V/m]

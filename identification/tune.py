@@ -9,7 +9,7 @@ reference of the chosen joint(s) steps by ``STEP`` (default: θ +0.02 rad, r +1 
 The response is the *link displacement* from that equilibrium, y(t) = x(t) − x(0) + q0_j
 (the belt sag is constant, so a perfect controller ends at q1 exactly); on the ``thesis`` model
 r and z are the thesis's own outputs rp4·θ2 (eqs. 83, 99), since in eqs. 77–79 as written the
-carriages do not feel their motors (notes, erratum 5). Window 0–2 s (Apêndice G's), 2001
+carriages do not feel their motors (docs/model.md, erratum 5). Window 0–2 s (Apêndice G's), 2001
 samples. Why 1 mm: the drives are heavily overdamped by the guessed damping cm = c = 0.5
 (≈ 2·10⁴ N·s/m reflected to z), so with ±51.9 V the carriage moves at most ≈ 26 mm/s upwards
 against gravity; a 50 mm step is a voltage-saturated 2 s ramp for every controller and
@@ -46,8 +46,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
-import time
 
 import equinox as eqx
 import jax
@@ -56,26 +54,25 @@ import numpy as np
 import optax
 
 from robotau_jax import metrics
-from robotau_jax.controllers import (CTC, PID, FullStateFeedback, StateFeedback, drive_reflected,
-                                     lqr_drive_gains, motor_constants, motor_to_link_ratio,
-                                     static_equilibrium, thesis_state_gains, voltage_limits)
+from robotau_jax.controllers import CTC, PID, FullStateFeedback, StateFeedback
+from robotau_jax.design import classical_pid_gains, ctc_initial_gains, lqr_drive_gains
+from robotau_jax.drive import motor_to_link_ratio, voltage_limits
+from robotau_jax.equilibrium import static_equilibrium
+from robotau_jax.layout import OPERATING_POINT
 from robotau_jax.models import LINK, SHAFT, get_model
-from robotau_jax.params import Params, preset
-from robotau_jax.references import SampledReference, StepReference
+from robotau_jax.params import UNKNOWN_NAMES, Params, preset
+from robotau_jax.references import StepReference
 from robotau_jax.simulate import simulate
 
+from .progress import progress_bar
+
 JOINT_NAMES = ("base", "horizontal", "vertical")
-Q0 = (math.pi / 2, 0.5, 0.5)
+Q0 = OPERATING_POINT
 STEP = (0.02, 0.001, 0.001)
 T_END = 2.0
 N_SAMPLES = 2001
 W_OS = 1000.0
 W_U = 1e-3
-UNCERTAIN_PREFIXES = ("KT1", "KT2", "c1", "c2", "c3", "cm", "Jm", "Jp1", "Jp2", "Jp3", "Jp4")
-
-
-def log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def joint_mask(joint: str) -> np.ndarray:
@@ -120,7 +117,7 @@ def make_problem(model_name="lagrange", joint="vertical", preset_name="thesis_ta
             f"the {model_name} model cannot be held at rest at q0 within the voltage limit: "
             f"the {JOINT_NAMES[k]} motor needs {float(u_hold[k]):.1f} V (limit {umax[k]:.1f} V)"
             + (" — in eqs. 77-79 as written the carriage weight m2*g acts on theta2v as a torque "
-               "without the pulley radius (notes, erratum 5), so no controller within the limit "
+               "without the pulley radius (docs/model.md, erratum 5), so no controller within the limit "
                "holds the vertical link on this model; use --model lagrange"
                if model_name == "thesis" and k == 2 else ""))
     ts = jnp.linspace(0.0, t_end, n)
@@ -138,49 +135,13 @@ def outputs(model_name: str, p: Params, ys):
 
 # ---------------------------------------------------------------------------------------------
 # Controllers from gain dicts
-def classical_pid_gains(p: Params, wn=(15.0, 15.0, 15.0)) -> dict:
-    r"""A classically tuned PID per joint (the baseline where the thesis design is not usable).
-
-    Rigid drive model M·ẍ + B·ẋ = G·U with G = N·Kt/Ra, M and B the link, drive and back-EMF
-    terms reflected to the link: PD for a critically damped ω_n (kp = M·ω_n²/G,
-    kd = max(2·ζ·ω_n·M − B, 0)/G, so kd = 0 on these overdamped drives), then because the
-    drives are so overdamped, kp is set for a first-order closed loop of bandwidth ω_n,
-    kp = B·ω_n/G, and ki = kp·ω_n/4 (integral corner a quarter of the bandwidth, Ziegler–
-    Nichols-like margin).
-    """
-    kt, ra = motor_constants(p)
-    n = motor_to_link_ratio(p)
-    m_d, b_d = drive_reflected(p)
-    G = n * kt / ra
-    B = b_d + n**2 * kt**2 / ra
-    M = m_d + jnp.array([p.Izz1 + p.Izz2 + p.m2 * (p.D**2 + Q0[1] ** 2), p.m2, p.m2])
-    wn = jnp.asarray(wn, float)
-    kp = B * wn / G
-    kd = jnp.maximum(2 * wn * M - B, 0.0) / G + 1e-3 * kp / wn
-    ki = kp * wn / 4.0
-    return {"kp": kp, "ki": ki, "kd": kd}
-
-
-def thesis_gains(p: Params, k2: float = 100.0) -> dict:
-    """The thesis's design as state gains k (rows b, h, v; columns θ1, θ̇1, θ2) and k2: K1 row 2
-    (Uv) on the vertical drive with K2 = 100; base and horizontal (not designed in the thesis)
-    get the equivalent of the classical PD (k on θ1 = kp/N, on θ̇1 = kd/N, a tiny θ2 term)."""
-    K, _ = thesis_state_gains(p)
-    c = classical_pid_gains(p)
-    n = motor_to_link_ratio(p)
-    k = jnp.stack([c["kp"] / n, c["kd"] / n, 1e-3 * c["kp"] / n], axis=1)
-    k = k.at[2].set(jnp.asarray(K[0]))
-    k2 = c["kp"].at[2].set(k2)
-    return {"k": k, "k2": k2}
-
-
 def state_to_tunable(p: Params, g: dict) -> dict:
     r"""Re-express state gains for tuning: u = −k1·θ1 − kv·θ̇1 − k3·θ2 + … equals
     −(k1 + k3/i)·θ1 − kv·θ̇1 − k3·(θ2 − θ1/i): a motor-position gain, a velocity gain and a gain on
     the first belt's stretch. The thesis's K1 is nearly a pure stretch gain (k1 + k3/i = 4.5 of
     k3 = 30 818 V/rad), so tuning the raw entries in log space breaks that cancellation at the
     first step; these three are independent."""
-    i = jnp.stack([p.ib, p.ih, p.iv])
+    i = p.stack("i")
     k = jnp.asarray(g["k"])
     return {"k_pos": k[:, 0] + k[:, 2] / i, "k_vel": k[:, 1], "k_stretch": k[:, 2],
             "k2": jnp.asarray(g["k2"])}
@@ -197,14 +158,9 @@ def classical_state_gains(p: Params) -> dict:
 
 
 def tunable_to_state(p: Params, g: dict) -> dict:
-    i = jnp.stack([p.ib, p.ih, p.iv])
+    i = p.stack("i")
     k = jnp.stack([g["k_pos"] - g["k_stretch"] / i, g["k_vel"], g["k_stretch"]], axis=1)
     return {"k": k, "k2": g["k2"]}
-
-
-def ctc_initial_gains(wn=(15.0, 15.0, 15.0)) -> dict:
-    wn = jnp.asarray(wn, float)
-    return {"kp": wn**2, "kd": 2 * wn}
 
 
 # LQI weights of the full-state design (``robotau_jax.controllers.lqr_weights``), chosen by a
@@ -305,7 +261,7 @@ def sample_plants(p: Params, n: int, spread: float = 0.3, seed: int = 0) -> Para
     vals = {}
     for name in names:
         v = float(getattr(p, name))
-        if any(name.startswith(pre) and len(name) == len(pre) + 1 for pre in UNCERTAIN_PREFIXES):
+        if name in UNKNOWN_NAMES:
             vals[name] = jnp.asarray(v * rng.uniform(1 - spread, 1 + spread, n))
         else:
             vals[name] = jnp.full(n, v)
@@ -319,7 +275,7 @@ def batch_equilibria(prob: StepProblem, plants: Params):
 # ---------------------------------------------------------------------------------------------
 def tune(kind: str, prob: StepProblem, *, steps: int = 60, lr: float = 0.1, loss: str = "ise",
          robust: int = 0, spread: float = 0.3, seed: int = 0, init: dict | None = None,
-         clip: float | None = None):
+         clip: float | None = None, progress: bool = True):
     """Adam on the log-gains (``clip``: clip the gradient's global norm first,
     ``optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))``). Returns (best gains,
     history of losses)."""
@@ -360,191 +316,14 @@ def tune(kind: str, prob: StepProblem, *, steps: int = 60, lr: float = 0.1, loss
 
     best = (math.inf, theta)
     history = []
-    t0 = time.time()
-    for it in range(steps):
-        val, grad = vg(theta)
-        val = float(val)
-        history.append(val)
-        if math.isfinite(val) and val < best[0]:
-            best = (val, theta)
-        if it % 5 == 0 or it == steps - 1:
-            log(f"tune {kind}: step {it + 1}/{steps} loss {val:.5g} (best {best[0]:.5g}) "
-                f"[{time.time() - t0:.0f} s]")
-        theta, state = update(theta, state, grad)
+    with progress_bar(steps, f"tune {kind}", enabled=progress) as bar:
+        for it in range(steps):
+            val, grad = vg(theta)
+            val = float(val)
+            history.append(val)
+            if math.isfinite(val) and val < best[0]:
+                best = (val, theta)
+            bar.update(1)
+            bar.set_postfix_str(f"loss {val:.5g} (best {best[0]:.5g})")
+            theta, state = update(theta, state, grad)
     return from_log(best[1], signs, g0, free), history
-
-
-# ---------------------------------------------------------------------------------------------
-def evaluate(kind: str, gains: dict, prob: StepProblem, p_plant=None, y0=None) -> dict:
-    """Metrics per stepped joint: {joint: M}."""
-    p_plant = prob.p if p_plant is None else p_plant
-    tr = run_step(kind, gains, prob, p_plant, y0, throw=False)
-    if not bool(tr.ok):
-        return {JOINT_NAMES[j]: {"unstable_or_failed": True} for j in np.flatnonzero(prob.mask)}
-    y = outputs(prob.model_name, p_plant, tr.ys)
-    y = y - y[0] + prob.q0
-    out = {}
-    for j in np.flatnonzero(prob.mask):
-        m = metrics.to_floats(metrics.step_metrics(prob.ts, y[:, j], prob.q1[j], tr.us[:, j]))
-        out[JOINT_NAMES[j]] = {k: m[k] for k in metrics.METRIC_NAMES}
-    return out
-
-
-def evaluate_batch(kind, gains, prob: StepProblem, n: int, spread=0.3, seed=1) -> dict:
-    """Mean and worst case of each metric over n plants drawn from the uncertainty."""
-    plants = sample_plants(prob.p, n, spread, seed)
-    y0s = batch_equilibria(prob, plants)
-    rows = []
-    for i in range(n):
-        pp = jax.tree_util.tree_map(lambda a: a[i], plants)
-        rows.append(evaluate(kind, gains, prob, pp, y0s[i]))
-    out = {}
-    for jn in rows[0]:
-        ms = [r[jn] for r in rows]
-        if any("unstable_or_failed" in m for m in ms):
-            out[jn] = {"failed": sum("unstable_or_failed" in m for m in ms), "n": n}
-            ms = [m for m in ms if "unstable_or_failed" not in m]
-            if not ms:
-                continue
-        mean, worst = {}, {}
-        for k in metrics.METRIC_NAMES:
-            v = [m[k] for m in ms]
-            fin = [x for x in v if x is not None]
-            mean[k] = float(np.mean(fin)) if len(fin) == len(v) else None
-            worst[k] = max(fin) if len(fin) == len(v) else None
-        out.setdefault(jn, {}).update({"mean": mean, "worst": worst, "n": n})
-    return out
-
-
-def gains_json(g: dict) -> dict:
-    return {k: np.asarray(v).tolist() for k, v in g.items()}
-
-
-def is_stable_design(kind, gains, prob) -> bool:
-    """The design does not fail on this plant: the solve succeeds and the output stays within
-    10 step sizes of the reference and comes to rest (a badly-off but stable design, such as
-    the thesis's on ``lagrange``, counts as stable: its steady-state error is reported)."""
-    tr = run_step(kind, gains, prob, throw=False)
-    if not bool(tr.ok):
-        return False
-    y = outputs(prob.model_name, prob.p, tr.ys)
-    y = y - y[0] + prob.q0
-    d = np.abs(np.asarray(prob.q1 - prob.q0))[prob.mask]
-    e = np.abs(np.asarray(prob.q1 - y))[:, prob.mask]
-    tail = np.asarray(y)[-len(y) // 10:, prob.mask]
-    return bool(np.all(e < 10 * d) and np.all(np.ptp(tail, axis=0) < 0.05 * d))
-
-
-# ---------------------------------------------------------------------------------------------
-# Tracking the thesis's line and arc
-def thesis_reference(name: str, dt: float = 0.002, t_extra: float = 2.0):
-    """SampledReference of the thesis's line (Apêndice E) or arc (Apêndice F), joint space via IK
-    (``robotau_jax.trajectory``), plus the Cartesian samples; tf = 16 s, then held 2 s."""
-    from robotau_jax import trajectory as trj
-
-    traj = trj.thesis_line() if name == "line" else trj.thesis_arc()
-    ts = jnp.arange(0.0, traj.tf + t_extra + 0.5 * dt, dt)
-    s = traj.sample(ts)
-    return SampledReference(ts, s.q, s.qd, s.qdd), s
-
-
-def track(kind: str, gains: dict, name: str, p: Params | None = None, n_out: int = 1801):
-    """Closed-loop tracking on ``lagrange`` (all three joints). Returns a dict of errors and the
-    sampled arrays for plotting."""
-    from robotau_jax.kinematics import fk
-
-    p = preset() if p is None else p
-    ref, s = thesis_reference(name)
-    q0 = s.q[0]
-    model = get_model("lagrange", voltage_limit=True)
-    y0, u_hold = static_equilibrium(model, p, q0)
-    ts = jnp.linspace(0.0, float(ref.ts[-1]), n_out)
-    prob = StepProblem("lagrange", model, p, np.ones(3, bool), q0, q0, ts, y0, u_hold)
-    ctrl = build_controller(kind, gains, prob, y0, ref=ref)
-    tr = simulate(model, p, y0, ts, controller=ctrl, max_steps=200_000, throw=False)
-    if not bool(tr.ok):
-        return {"failed": True}
-    q = tr.ys[:, jnp.array(LINK)]
-    qr = jax.vmap(lambda t: ref(t)[0])(ts)
-    # the belts sag under gravity by a constant amount: compare displacements for z as in the
-    # step tests, absolute values for θ and r (no static load there)
-    q = q.at[:, 2].add(-(q[0, 2] - q0[2]))
-    e = qr - q
-    p_act = jax.vmap(lambda qq: fk(qq, p.D))(q)
-    p_ref = jax.vmap(lambda qq: fk(qq, p.D))(qr)
-    ec = jnp.linalg.norm(p_act - p_ref, axis=1)
-    res = {
-        "joint_rms": np.sqrt(np.mean(np.asarray(e) ** 2, axis=0)).tolist(),
-        "joint_max": np.max(np.abs(np.asarray(e)), axis=0).tolist(),
-        "cartesian_rms_m": float(np.sqrt(np.mean(np.asarray(ec) ** 2))),
-        "cartesian_max_m": float(np.max(np.asarray(ec))),
-        "peak_voltage": np.max(np.abs(np.asarray(tr.us)), axis=0).tolist(),
-    }
-    arrays = {"ts": np.asarray(ts), "q": np.asarray(q), "q_ref": np.asarray(qr),
-              "p": np.asarray(p_act), "p_ref": np.asarray(p_ref), "u": np.asarray(tr.us)}
-    return res, arrays
-
-
-# ---------------------------------------------------------------------------------------------
-# What any controller can reach: minimum-ISE voltage under the limit
-def ise_lower_bound(prob: StepProblem, *, joint: int = 2, dt: float = 2e-3, horizon: float = 1.0):
-    r"""The smallest ISE that *any* controller (feedback or open loop, knowing the plant
-    exactly) can reach on this step within the voltage limit.
-
-    The drive of ``joint`` on ``lagrange`` is linear (linear belts, constant gravity) up to the
-    voltage clip, and it decouples from the others for the vertical link, so with a
-    zero-order-hold voltage sequence u_k (step ``dt``) the link response is z = Φ·(u − u_hold)
-    with Φ the lower-triangular Toeplitz matrix of the exact discretization of
-    :func:`robotau_jax.controllers.drive_linearization`. Minimising Σ(q1 − z_k)²·dt subject
-    to −Umax ≤ u_k ≤ Umax is a bounded linear least-squares problem
-    (``scipy.optimize.lsq_linear``, BVLS), convex, so its optimum is global. The voltage
-    sequence found is then replayed open loop through the nonlinear simulation, and the
-    ISE/overshoot reported are those of that replay, with the same metrics as the controllers.
-    The optimisation runs over the first ``horizon`` seconds (the voltage is the hold voltage
-    after it): its discrete optimum, the ISE over [0, horizon] only, is a *lower* bound for the
-    ISE of any controller over the window; the replay over the whole window is an *achieved*
-    ISE. The two agree to a few 1e-4 relative when the optimum has settled within the horizon.
-    Returns a dict with both, the replay's metrics and the voltage sequence.
-    """
-    import scipy.linalg
-    import scipy.optimize
-
-    from robotau_jax.controllers import drive_linearization
-    from robotau_jax.simulate import SampledInput
-
-    t_end = min(horizon, float(prob.ts[-1]))
-    a, b = drive_linearization(prob.model, prob.p, prob.y0, prob.u_hold)[joint]
-    m = scipy.linalg.expm(np.block([[a, b], [np.zeros((1, 7))]]) * dt)
-    ad, bd = m[:6, :6], m[:6, 6:]
-    n = int(round(t_end / dt))
-    h = np.empty(n)
-    x = bd[:, 0].copy()
-    for k in range(n):
-        h[k] = x[2]
-        x = ad @ x
-    phi = np.zeros((n, n))
-    for i in range(n):
-        phi[i:, i] = h[:n - i]
-    delta = float(prob.q1[joint] - prob.q0[joint])
-    uh = float(prob.u_hold[joint])
-    um = float(voltage_limits(prob.p)[joint])
-    sq = math.sqrt(dt)
-    res = scipy.optimize.lsq_linear(phi * sq, np.full(n, delta) * sq, bounds=(-um - uh, um - uh),
-                                    method="bvls", tol=1e-14, max_iter=50_000)
-    # replay: the optimum over the first 80 % of the horizon (the last samples of a truncated
-    # problem are free to do anything: their effect falls after it), then the hold voltage
-    n_keep = int(0.8 * n)
-    u = np.tile(np.asarray(prob.u_hold), (n_keep + 1, 1))
-    u[:n_keep, joint] = res.x[:n_keep] + uh
-    ts_u = np.arange(n_keep + 1) * dt
-    inp = SampledInput(jnp.asarray(ts_u), jnp.asarray(u), hold="zoh")
-    tr = simulate(prob.model, prob.p, prob.y0, prob.ts, input=inp, max_steps=100_000)
-    y = outputs(prob.model_name, prob.p, tr.ys)
-    y = y - y[0] + prob.q0
-    mets = metrics.to_floats(metrics.step_metrics(prob.ts, y[:, joint], prob.q1[joint], tr.us[:, joint]))
-    discrete = float((np.sum((delta - phi @ res.x) ** 2) + 0.5 * delta**2) * dt)
-    return {"metrics": {k: mets[k] for k in metrics.METRIC_NAMES}, "lower_bound_ise": discrete,
-            "dt": dt, "horizon_s": t_end, "solver_status": int(res.status),
-            "saturated_fraction_first_50ms": float(np.mean(np.isclose(np.abs(u[: int(0.05 / dt), joint]), um))),
-            "replayed_s": n_keep * dt,
-            "u": u[:, joint]}

@@ -1,4 +1,4 @@
-"""Small I/O helpers shared by every command: atomic writes, headless matplotlib."""
+"""Atomic file writes: a reader sees the old file or the whole new one, never a part."""
 
 from __future__ import annotations
 
@@ -22,28 +22,3 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-
-
-def atomic_savefig(fig, path: str | os.PathLike, **kw) -> None:
-    """Save a matplotlib figure atomically (same directory, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, **{"dpi": 120, "bbox_inches": "tight", **kw})
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def pyplot():
-    """matplotlib.pyplot on the headless Agg backend."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt

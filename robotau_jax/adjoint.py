@@ -36,6 +36,8 @@ the next step's F_1 (one VJP more per step).
 
 from __future__ import annotations
 
+import abc
+
 import diffrax
 import equinox as eqx
 import jax
@@ -62,8 +64,46 @@ def _dense_weights(theta):
 BLOCK = 128   # steps whose parameter cotangents are taken together (32 to 512 measured alike)
 
 
-class DiscreteAdjoint(eqx.Module):
-    """Marker for :func:`robotau_jax.simulate.simulate`: reverse mode by :func:`solve`."""
+class AbstractAdjoint(eqx.Module):
+    """How :func:`robotau_jax.simulate.simulate` solves, and so how ``jax.grad`` differentiates.
+
+    ``solve`` returns ``(ys, result, num_steps)``: the states at ``ts`` (a pytree like
+    ``state0`` with a leading time axis), diffrax's result code and the number of steps.
+    """
+
+    @abc.abstractmethod
+    def solve(self, field, args, state0, ts, solver, stepsize_controller, *, dt0,
+              max_steps: int):
+        """Solve ``d state/dt = field(t, state, args)`` from ``ts[0]``, saved at ``ts``."""
+
+
+class DiscreteAdjoint(AbstractAdjoint):
+    """Reverse mode written out for Tsit5 (:func:`solve`): simulate's default for Tsit5."""
+
+    def solve(self, field, args, state0, ts, solver, stepsize_controller, *, dt0, max_steps):
+        if not isinstance(solver, diffrax.Tsit5):
+            raise ValueError(f"simulate: DiscreteAdjoint needs the Tsit5 solver, got {type(solver).__name__}")
+        return solve(field, args, state0, ts, stepsize_controller, dt0=dt0, max_steps=max_steps)
+
+
+class DiffraxAdjoint(AbstractAdjoint):
+    """One of diffrax's adjoints (``RecursiveCheckpointAdjoint``, ``ForwardMode`` for
+    ``jax.jacfwd`` and optimistix's least-squares solvers, ...) around ``diffeqsolve``."""
+
+    adjoint: diffrax.AbstractAdjoint = diffrax.RecursiveCheckpointAdjoint()
+
+    def solve(self, field, args, state0, ts, solver, stepsize_controller, *, dt0, max_steps):
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(field), solver, t0=ts[0], t1=ts[-1], dt0=dt0, y0=state0, args=args,
+            saveat=diffrax.SaveAt(ts=ts), stepsize_controller=stepsize_controller,
+            adjoint=self.adjoint, max_steps=max_steps, throw=False)
+        return sol.ys, sol.result, sol.stats["num_steps"]
+
+
+def default_adjoint(solver: diffrax.AbstractSolver) -> AbstractAdjoint:
+    """:class:`DiscreteAdjoint` for Tsit5 (the same derivative as diffrax's
+    ``RecursiveCheckpointAdjoint``, several times cheaper), diffrax's otherwise."""
+    return DiscreteAdjoint() if isinstance(solver, diffrax.Tsit5) else DiffraxAdjoint()
 
 
 def solve(field, args, state0, ts, stepsize_controller, *, dt0, max_steps: int):

@@ -51,7 +51,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 D_THESIS = 0.135  # [m], Apêndice C; the same as ``preset().D``
 
 __all__ = [
-    "D_THESIS", "Workspace", "fk", "fk_transform", "ik", "jacobian", "joint_rates", "plot_workspace",
+    "D_THESIS", "Workspace", "fk", "fk_transform", "ik", "jacobian", "joint_rates",
     "reachable", "within_limits", "workspace_grid", "wrap_angle",
 ]
 
@@ -204,29 +204,3 @@ def workspace_grid(params=None, *, D: float | None = None, theta_step: float = m
     grid = np.stack(np.meshgrid(th, r, z, indexing="ij"), axis=-1).reshape(-1, 3)
     q = jnp.asarray(grid)
     return Workspace(q=q, p=jax.vmap(fk, in_axes=(0, None))(q, D))
-
-
-def plot_workspace(ws: Workspace, path, title: str = "ROBOTAU workspace (Apêndice C)") -> None:
-    """Figura 7: the cylindrical volume seen from above (xy), the front (xz), the side (yz)
-    and in 3D; written atomically to ``path``."""
-    from ._io import atomic_savefig, pyplot
-
-    plt = pyplot()
-    p = np.asarray(ws.p)
-    fig = plt.figure(figsize=(11, 9))
-    views = [((0, 1), "x [m]", "y [m]", "top (xy)"), ((0, 2), "x [m]", "z [m]", "front (xz)"),
-             ((1, 2), "y [m]", "z [m]", "side (yz)")]
-    for k, ((i, j), xl, yl, name) in enumerate(views):
-        ax = fig.add_subplot(2, 2, k + 1)
-        ax.plot(p[:, i], p[:, j], "b.", markersize=1)
-        ax.set(xlabel=xl, ylabel=yl, title=name, aspect="equal")
-        ax.grid(True)
-    ax = fig.add_subplot(2, 2, 4, projection="3d")
-    ax.plot(p[:, 0], p[:, 1], p[:, 2], "b.", markersize=0.5)
-    ax.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]", title="3D")
-    ax.view_init(elev=60, azim=-102)  # MATLAB's view(-12, 60)
-    fig.suptitle(title)
-    try:
-        atomic_savefig(fig, path)
-    finally:
-        plt.close(fig)

@@ -17,7 +17,7 @@ and z it drives the carriage through pulley 3 of radius ``rp3j``.
 Presets
 -------
 ``thesis_tables`` (default)
-    Tabelas 1–3 and Apêndice A in SI, as ``shared/notes/robotau-model.md`` fixes them:
+    Tabelas 1–3 and Apêndice A in SI, as ``docs/model.md`` explains:
     Jm from kg·cm² (×1e-4), cm = 0.5 N·m·s/rad, base ratio 6 *per stage*.
 ``thesis_appendix_g``
     The numbers the thesis itself used in Apêndice G (Tabelas 7–9): motor inertias 100×
@@ -102,6 +102,13 @@ class Params(eqx.Module):
         """``p.joint("KT2", "v") is p.KT2v``."""
         return getattr(self, name + j)
 
+    def stack(self, name: str):
+        """The three joints' values of one symbol, in the order b, h, v:
+        ``p.stack("Kt") == jnp.stack([p.Ktb, p.Kth, p.Ktv])``."""
+        import jax.numpy as jnp
+
+        return jnp.stack([getattr(self, name + j) for j in JOINTS])
+
 
 PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Params))
 
@@ -155,7 +162,7 @@ def validate(p: Params, source: str = "parameters") -> Params:
 def _thesis_tables() -> dict[str, float]:
     d: dict[str, float] = {}
     per_joint = {
-        # Tabela 1 (Jm kg·cm² → kg·m²; La mH → H), cm = 0.5 (notes, erratum 2)
+        # Tabela 1 (Jm kg·cm² → kg·m²; La mH → H), cm = 0.5 (docs/model.md, erratum 2)
         "Jm": (2.60e-4, 1.50e-4, 0.39e-4),
         "Kt": (0.80, 0.56, 0.53),
         "Ra": (1.50, 2.70, 4.90),
@@ -172,7 +179,7 @@ def _thesis_tables() -> dict[str, float]:
         "c3": (0.5, 0.5, 0.5),
         "KT1": (1e4, 1e4, 1e4),
         "KT2": (1e4, 2e4, 2e4),
-        # Tabela 3; base 36:1 in two 6:1 stages (erratum 4)
+        # Tabela 3; base 36:1 in two 6:1 stages (docs/model.md, erratum 4)
         "i": (6.0, 3.0, 3.0),
         "rp1": (0.0210, 0.0240, 0.0240),
         "rp2": (0.1270, 0.0725, 0.0725),
@@ -192,8 +199,8 @@ def _thesis_tables() -> dict[str, float]:
 def _thesis_appendix_g() -> dict[str, float]:
     d = _thesis_tables()
     for j in JOINTS:
-        d["Jm" + j] *= 100.0   # Apêndice G: Jmv = 0.0039 (erratum 1)
-    d["ib"] = 36.0             # eqs. 77 use the total ratio in each stage (erratum 4)
+        d["Jm" + j] *= 100.0   # Apêndice G: Jmv = 0.0039 (docs/model.md, erratum 1)
+    d["ib"] = 36.0             # eqs. 77 use the total ratio in each stage (docs/model.md, erratum 4)
     return d
 
 
@@ -203,8 +210,19 @@ PRESETS: dict[str, callable] = {
 }
 
 
+def require_float64() -> None:
+    """robotau_jax computes in float64; fail early, with the fix, when JAX is set to float32."""
+    import jax
+
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(
+            "robotau_jax needs JAX in float64: call jax.config.update('jax_enable_x64', True) "
+            "before building parameters (the robotau command does this itself)")
+
+
 def preset(name: str = "thesis_tables", **overrides: float) -> Params:
     """A named parameter set, optionally with some values overridden."""
+    require_float64()
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
     values = PRESETS[name]()

@@ -3,9 +3,8 @@ r"""Integrate a ROBOTAU model with diffrax, open loop or with a controller in th
 One function, :func:`simulate`, pure and jit/vmap/grad-able in the parameters, the initial
 state and the input. The input is either
 
-* an :class:`Input` (voltages as a function of time: :class:`SampledInput`,
-  :class:`ConstantInput`), or
-* a :class:`Controller` in the loop: a pure function of time, the plant state and its
+* an input (:mod:`robotau_jax.inputs`: voltages as a function of time), or
+* a controller in the loop (:mod:`robotau_jax.controllers`): a pure function of time, the plant state and its
   own state, returning the voltages and its own state derivative (PID integrators and the
   like live in the ODE state, so the closed loop is integrated as one system).
 
@@ -29,7 +28,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from . import adjoint as _adjoint
+from .layout import LINK
+from .adjoint import AbstractAdjoint, DiffraxAdjoint, default_adjoint
+from .controllers import AbstractController
+from .inputs import AbstractInput
 from .params import Params
 from .stability import max_stable_step
 
@@ -38,80 +40,11 @@ class SimulationError(RuntimeError):
     """The ODE solve failed (step limit reached, or the state became non-finite)."""
 
 
-# --- inputs -----------------------------------------------------------------------------------
-class Input(eqx.Module):
-    """Armature voltages ``u(t) = (Ub, Uh, Uv)`` [V]."""
-
-    def __call__(self, t) -> Float[Array, "3"]:
-        raise NotImplementedError
-
-    def jump_times(self):
-        """Times where u(t) jumps (the step-size controller steps onto them), or None."""
-        return None
-
-
-class ConstantInput(Input):
-    u: Float[Array, "3"]
-
-    def __call__(self, t):
-        return jnp.asarray(self.u, dtype=float)
-
-
-class SampledInput(Input):
-    r"""Voltages sampled at times ``ts``.
-
-    ``hold="zoh"`` (zero-order hold, what a DAC does): u(t) = u_k for t_k ≤ t < t_{k+1};
-    the solver is told every sample time, so it never steps across a jump.
-    ``hold="linear"``: linear interpolation between samples (smooth input, larger steps).
-    """
-
-    ts: Float[Array, " n"]
-    us: Float[Array, "n 3"]
-    hold: str = eqx.field(static=True, default="zoh")
-
-    def __call__(self, t):
-        if self.hold == "linear":
-            return jax.vmap(lambda col: jnp.interp(t, self.ts, col), in_axes=1)(self.us)
-        k = jnp.clip(jnp.searchsorted(self.ts, t, side="right") - 1, 0, self.ts.shape[0] - 1)
-        return self.us[k]
-
-    def jump_times(self):
-        return self.ts[1:] if self.hold == "zoh" else None
-
-
-def step_input(joint: str, volts: float, t_step: float = 0.0) -> Input:
-    """A voltage step on one joint (``"base"|"horizontal"|"vertical"`` or ``b|h|v``) at ``t_step``."""
-    k = joint_index(joint)
-    u = jnp.zeros(3).at[k].set(volts)
-    if t_step <= 0.0:
-        return ConstantInput(u)
-    return SampledInput(jnp.array([0.0, t_step]), jnp.stack([jnp.zeros(3), u]), hold="zoh")
-
-
-_JOINT_ALIASES = {"b": 0, "base": 0, "theta": 0, "h": 1, "horizontal": 1, "r": 1,
-                  "v": 2, "vertical": 2, "z": 2}
-
-
-def joint_index(joint: str) -> int:
-    try:
-        return _JOINT_ALIASES[joint]
-    except KeyError:
-        raise ValueError(f"unknown joint {joint!r}; use base|horizontal|vertical (or b|h|v)") from None
-
-
-# --- controllers ------------------------------------------------------------------------------
-class Controller(eqx.Module):
-    """A continuous-time controller in the loop.
-
-    ``__call__(t, y, x) -> (u, dx)``: voltages from the plant state ``y`` (a controller uses
-    only what it may measure) and its own state ``x`` (e.g. PID integrators), and ``dx/dt``.
-    """
-
-    def init_state(self) -> Float[Array, " nx"]:
-        return jnp.zeros(0)
-
-    def __call__(self, t, y, x) -> tuple[Float[Array, "3"], Float[Array, " nx"]]:
-        raise NotImplementedError
+STEP_LIMIT_MESSAGE = (
+    "the solver hit its step limit before the end of the run; the model may be too stiff for "
+    "these tolerances or the state diverged. Raise max_steps, loosen rtol/atol, or shorten the run.")
+FAILED_MESSAGE = ("the solve failed (non-finite state or solver error); check the parameters "
+                  "and the input for non-physical values.")
 
 
 class Trajectory(eqx.Module):
@@ -141,14 +74,14 @@ def simulate(
     y0: Float[Array, " ny"],
     ts: Float[Array, " n"],
     *,
-    input: Input | None = None,
-    controller: Controller | None = None,
+    input: AbstractInput | None = None,
+    controller: AbstractController | None = None,
     solver: diffrax.AbstractSolver | None = None,
     rtol: float = DEFAULT_RTOL,
     atol: float = DEFAULT_ATOL,
     dt0: float | None = 1e-4,
     max_steps: int = DEFAULT_MAX_STEPS,
-    adjoint: diffrax.AbstractAdjoint | _adjoint.DiscreteAdjoint | None = None,
+    adjoint: AbstractAdjoint | diffrax.AbstractAdjoint | None = None,
     adaptive: bool = True,
     dtmax: float | None = None,
     throw: bool = True,
@@ -157,11 +90,13 @@ def simulate(
 
     Exactly one of ``input`` (open loop) and ``controller`` (closed loop) is given.
 
-    ``adjoint``: how ``jax.grad`` differentiates the solve. ``None`` picks
-    :class:`~robotau_jax.adjoint.DiscreteAdjoint` for Tsit5 (the same derivative as diffrax's
-    ``RecursiveCheckpointAdjoint``, several times cheaper; memory ``max_steps × ny``) and
-    ``RecursiveCheckpointAdjoint`` for other solvers; pass ``diffrax.ForwardMode()`` to
-    differentiate with ``jax.jacfwd`` or optimistix's least-squares solvers.
+    ``adjoint``: how ``jax.grad`` differentiates the solve, an
+    :class:`~robotau_jax.adjoint.AbstractAdjoint` (a diffrax adjoint is wrapped in
+    :class:`~robotau_jax.adjoint.DiffraxAdjoint`). ``None`` picks
+    :func:`~robotau_jax.adjoint.default_adjoint`: the hand-written reverse mode for Tsit5 (the
+    same derivative as diffrax's ``RecursiveCheckpointAdjoint``, several times cheaper; memory
+    ``max_steps × ny``). Pass ``diffrax.ForwardMode()`` to differentiate with ``jax.jacfwd``
+    or optimistix's least-squares solvers.
 
     ``dtmax``: the largest step. ``None`` caps it inside the explicit solver's stability
     region for the vector field's modes at the start (:func:`~robotau_jax.stability.max_stable_step`),
@@ -211,20 +146,11 @@ def simulate(
             stepsize = pid
 
     if adjoint is None:
-        adjoint = (_adjoint.DiscreteAdjoint() if type(solver) is diffrax.Tsit5
-                   else diffrax.RecursiveCheckpointAdjoint())
-    if isinstance(adjoint, _adjoint.DiscreteAdjoint):
-        if type(solver) is not diffrax.Tsit5:
-            raise ValueError(f"simulate: DiscreteAdjoint needs the Tsit5 solver, got {type(solver).__name__}")
-        ys_xs, result, num_steps = _adjoint.solve(
-            field, args, state0, ts, stepsize, dt0=dt0, max_steps=max_steps)
-    else:
-        sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(field), solver, t0=ts[0], t1=ts[-1], dt0=dt0, y0=state0, args=args,
-            saveat=diffrax.SaveAt(ts=ts), stepsize_controller=stepsize, adjoint=adjoint,
-            max_steps=max_steps, throw=False,
-        )
-        ys_xs, result, num_steps = sol.ys, sol.result, sol.stats["num_steps"]
+        adjoint = default_adjoint(solver)
+    elif isinstance(adjoint, diffrax.AbstractAdjoint):
+        adjoint = DiffraxAdjoint(adjoint)
+    ys_xs, result, num_steps = adjoint.solve(field, args, state0, ts, solver, stepsize,
+                                             dt0=dt0, max_steps=max_steps)
     ys, xs = ys_xs
     ok = (result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(ys))
     if controller is not None:
@@ -233,42 +159,29 @@ def simulate(
         us = jax.vmap(input)(ts)
     if throw:
         hit_limit = result == diffrax.RESULTS.max_steps_reached
-        ys = eqx.error_if(
-            ys, hit_limit,
-            f"simulate: the solver hit its step limit (max_steps={max_steps}) before the end "
-            "of the run; the model may be too stiff for these tolerances or the state diverged. "
-            "Raise max_steps, loosen rtol/atol, or shorten the run.")
-        ys = eqx.error_if(
-            ys, ~ok,
-            "simulate: the solve failed (non-finite state or solver error); check the parameters "
-            "and the input for non-physical values.")
+        ys = eqx.error_if(ys, hit_limit, f"simulate (max_steps={max_steps}): {STEP_LIMIT_MESSAGE}")
+        ys = eqx.error_if(ys, ~ok, f"simulate: {FAILED_MESSAGE}")
     return Trajectory(ts=ts, ys=ys, us=us, xs=xs, ok=ok, num_steps=num_steps)
 
 
 def run_checked(fn, *args, **kwargs):
-    """Call ``fn`` (a jitted simulation) and turn JAX's runtime error into :class:`SimulationError`.
-
-    For command-line and other non-traced callers: the message is the one ``simulate`` wrote.
-    """
+    """Call ``fn`` (a jitted simulation) and raise :class:`SimulationError` where ``simulate``
+    found the solve failed: for command-line and other callers outside a trace."""
     try:
         out = fn(*args, **kwargs)
         jax.block_until_ready(out)
         return out
-    except Exception as e:  # eqx.error_if surfaces as EquinoxRuntimeError or JaxRuntimeError
-        for line in str(e).splitlines():
-            k = line.find("simulate:")
-            if k >= 0:
-                raise SimulationError(line[k:].strip()) from None
+    except (eqx.EquinoxRuntimeError, jax.errors.JaxRuntimeError) as e:
+        for message in (STEP_LIMIT_MESSAGE, FAILED_MESSAGE):
+            if message in str(e):
+                raise SimulationError(message) from None
         raise
 
 
 def link_positions(ys: Float[Array, "... ny"]) -> Float[Array, "... 3"]:
     """(θ, r, z) from states in the shared layout."""
-    from .models.layout import LINK
-
     return ys[..., jnp.array(LINK)]
 
 
-__all__ = ["ConstantInput", "Controller", "Input", "SampledInput", "SimulationError",
-           "Trajectory", "joint_index", "link_positions", "run_checked", "simulate", "step_input"]
+__all__ = ["SimulationError", "Trajectory", "link_positions", "run_checked", "simulate"]
 

@@ -9,11 +9,12 @@ import pytest
 import robotau_jax as R
 from identification import sweep as S
 from robotau_jax.adjoint import DiscreteAdjoint
-from robotau_jax.controllers import static_equilibrium
+from robotau_jax.equilibrium import static_equilibrium
 from robotau_jax.models import Lagrange, initial_state
-from robotau_jax.models.layout import LINK
+from robotau_jax.layout import LINK
 from robotau_jax.params import PARAM_NAMES
-from robotau_jax.simulate import SampledInput, simulate
+from robotau_jax.inputs import SampledInput
+from robotau_jax.simulate import simulate
 from robotau_jax.stability import max_stable_step, stability_coefficients, stable_radius
 
 MODEL = Lagrange()

@@ -6,37 +6,30 @@ import numpy as np
 import pytest
 
 from identification.cli import main
-from identification.csvio import read_table, write_table
+from identification.io import read_table, write_table
 
 
-def run(capsys, *argv):
-    rc = main(list(argv) + ["--json"])
-    out = capsys.readouterr().out.strip().splitlines()
-    assert len(out) == 1, out
-    return rc, json.loads(out[0])
-
-
-def test_poles_reproduce_tabela7_as_json(capsys):
-    rc, obj = run(capsys, "poles", "--model", "thesis", "--preset", "thesis_appendix_g", "--joint", "vertical")
+def test_poles_reproduce_tabela7_as_json(run_cli):
+    rc, obj = run_cli("poles", "--model", "thesis", "--preset", "thesis_appendix_g", "--joint", "vertical")
     assert rc == 0
     ev = [complex(a, b) for a, b in obj["poles"]]
     assert any(abs(e - (-20.6 + 21.2j)) < 0.5 for e in ev)
     assert any(abs(e - (-39.5 + 919j)) < 2 for e in ev)
 
 
-def test_poles_reduced_tabela8(capsys):
-    rc, obj = run(capsys, "poles", "--reduced", "--preset", "thesis_appendix_g")
+def test_poles_reduced_tabela8(run_cli):
+    rc, obj = run_cli("poles", "--reduced", "--preset", "thesis_appendix_g")
     re = sorted(a for a, _ in obj["poles"])
     np.testing.assert_allclose(re, [-19600, -270, 41.8], rtol=0.01)
 
 
-def test_simulate_from_input_csv_writes_all_columns(tmp_path, capsys):
+def test_simulate_from_input_csv_writes_all_columns(tmp_path, run_cli):
     t = np.linspace(0, 0.2, 201)
     inp = tmp_path / "u.csv"
     write_table(inp, {"t": t, "u_b": 2 * np.sin(20 * t), "u_h": 0 * t, "u_v": 0 * t + 20})
     before = inp.read_bytes()
     out = tmp_path / "sim.csv"
-    rc, obj = run(capsys, "simulate", "--input", str(inp), "--out", str(out), "--plot", str(tmp_path / "s.png"))
+    rc, obj = run_cli("simulate", "--input", str(inp), "--out", str(out), "--plot", str(tmp_path / "s.png"))
     assert rc == 0 and obj["samples"] == 201
     tab = read_table(out, required=("t", "u_b", "u_h", "u_v", "theta", "r", "z", "theta_mb",
                                     "theta_mh", "theta_mv", "dtheta", "dr", "dz", "dtheta_mb"))
@@ -75,6 +68,6 @@ def test_negative_mass_in_params_file_names_the_parameter(tmp_path, capsys):
     assert rc == 2 and "m2" in err and str(pf) in err
 
 
-def test_figure22(tmp_path, capsys):
-    rc, obj = run(capsys, "figure22", "--out", str(tmp_path / "f22.png"), "--duration", "0.5")
+def test_figure22(tmp_path, run_cli):
+    rc, obj = run_cli("figure22", "--out", str(tmp_path / "f22.png"), "--duration", "0.5")
     assert rc == 0 and abs(obj["reduced_growth_rate_per_s"] - 41.8) < 1.0

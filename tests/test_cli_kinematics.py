@@ -12,54 +12,46 @@ from identification.cli import main
 from robotau_jax import preset, save_params
 
 
-def run(capsys, *argv):
-    rc = main([*argv, "--json"])
-    out = capsys.readouterr().out
-    lines = out.strip().splitlines()
-    assert len(lines) == 1, out          # exactly one JSON object on stdout
-    return rc, json.loads(lines[0])
-
-
-def test_fk(capsys):
-    rc, d = run(capsys, "fk", str(math.pi / 2), "0.5", "0.3")
+def test_fk(run_cli):
+    rc, d = run_cli("fk", str(math.pi / 2), "0.5", "0.3")
     assert rc == 0 and set(d) == {"x", "y", "z"}
     assert d["x"] == pytest.approx(-0.135) and d["y"] == pytest.approx(0.5) and d["z"] == 0.3
-    rc, d = run(capsys, "fk", "0", "0.5", "0.3", "--offset", "0")
+    rc, d = run_cli("fk", "0", "0.5", "0.3", "--offset", "0")
     assert (d["x"], d["y"]) == (pytest.approx(0.5), pytest.approx(0.0))
 
 
-def test_ik_appendix_b_and_round_trip(capsys):
-    rc, d = run(capsys, "ik", "0.5", "0.5", "0.3", "--offset", "0.1355")
+def test_ik_appendix_b_and_round_trip(run_cli):
+    rc, d = run_cli("ik", "0.5", "0.5", "0.3", "--offset", "0.1355")
     assert rc == 0 and d["reachable"] is True and d["within_limits"] is True
     assert d["theta_deg"] == pytest.approx(33.95, abs=0.01)
     assert d["r"] == pytest.approx(math.sqrt(0.5 - 0.1355**2))
-    _, p = run(capsys, "fk", str(d["theta"]), str(d["r"]), str(d["z"]), "--offset", "0.1355")
+    _, p = run_cli("fk", str(d["theta"]), str(d["r"]), str(d["z"]), "--offset", "0.1355")
     assert (p["x"], p["y"], p["z"]) == (pytest.approx(0.5), pytest.approx(0.5), pytest.approx(0.3))
 
 
-def test_ik_outside_limits_and_unreachable(capsys):
-    rc, d = run(capsys, "ik", "-0.5", "-0.5", "0.3")
+def test_ik_outside_limits_and_unreachable(run_cli):
+    rc, d = run_cli("ik", "-0.5", "-0.5", "0.3")
     assert rc == 0 and d["reachable"] is True and d["within_limits"] is False
-    rc, d = run(capsys, "ik", "0.05", "-0.1", "0.3")
+    rc, d = run_cli("ik", "0.05", "-0.1", "0.3")
     assert rc == 0
     assert d["reachable"] is False and d["within_limits"] is False
     assert d["theta"] is None and d["r"] is None and d["z"] is None
-    rc, d = run(capsys, "ik", "0.4", "0.2", "0.1")   # z below z_min = 0.175
+    rc, d = run_cli("ik", "0.4", "0.2", "0.1")   # z below z_min = 0.175
     assert d["reachable"] is True and d["within_limits"] is False
-    rc, d = run(capsys, "ik", "0.4", "0.2", "0.3", "--branch", "-1")
+    rc, d = run_cli("ik", "0.4", "0.2", "0.3", "--branch", "-1")
     assert d["r"] < 0 and d["within_limits"] is False
 
 
-def test_ik_uses_params_file(capsys, tmp_path):
+def test_ik_uses_params_file(run_cli, tmp_path):
     f = tmp_path / "p.json"
     save_params(preset(z_min=0.05), f)
-    _, d = run(capsys, "ik", "0.4", "0.2", "0.1", "--params", str(f))
+    _, d = run_cli("ik", "0.4", "0.2", "0.1", "--params", str(f))
     assert d["within_limits"] is True
 
 
-def test_trajectory_line_default_is_appendix_e(capsys, tmp_path):
+def test_trajectory_line_default_is_appendix_e(run_cli, tmp_path):
     out, fig = tmp_path / "line.csv", tmp_path / "line.png"
-    rc, d = run(capsys, "trajectory", "line", "--out", str(out), "--plot", str(fig), "--dt", "0.05")
+    rc, d = run_cli("trajectory", "line", "--out", str(out), "--plot", str(fig), "--dt", "0.05")
     assert rc == 0 and d["samples"] == 321 and d["duration"] == 16.0
     assert d["reachable"] is True and d["within_limits"] is True
     assert d["start"] == pytest.approx([0.5, 0.135, 0.175])
@@ -74,21 +66,21 @@ def test_trajectory_line_default_is_appendix_e(capsys, tmp_path):
     assert fig.read_bytes()[:4] == b"\x89PNG"
 
 
-def test_trajectory_arc_default_is_appendix_f(capsys, tmp_path):
+def test_trajectory_arc_default_is_appendix_f(run_cli, tmp_path):
     out = tmp_path / "arc.csv"
-    rc, d = run(capsys, "trajectory", "arc", "--out", str(out), "--dt", "0.05")
+    rc, d = run_cli("trajectory", "arc", "--out", str(out), "--dt", "0.05")
     assert rc == 0 and d["within_limits"] is True
     data = np.loadtxt(out, delimiter=",", skiprows=1)
     np.testing.assert_allclose(np.hypot(data[:, 1], data[:, 2]), math.hypot(0.4, 0.135), rtol=1e-10)
     np.testing.assert_allclose(data[:, 5], 0.4, rtol=1e-10)     # r column
 
 
-def test_trajectory_general_line_and_arc(capsys, tmp_path):
-    rc, d = run(capsys, "trajectory", "line", "--start", "0.4", "0.3", "0.2", "--end", "-0.3",
+def test_trajectory_general_line_and_arc(run_cli, tmp_path):
+    rc, d = run_cli("trajectory", "line", "--start", "0.4", "0.3", "0.2", "--end", "-0.3",
                 "0.4", "0.6", "--duration", "5", "--blend", "1", "--dt", "0.05",
                 "--out", str(tmp_path / "l.csv"))
     assert rc == 0 and d["samples"] == 101 and d["max_joint_speed"]["z"] == pytest.approx(0.1)
-    rc, d = run(capsys, "trajectory", "arc", "--start", "0.4", "0.3", "0.2", "--end", "-0.3",
+    rc, d = run_cli("trajectory", "arc", "--start", "0.4", "0.3", "0.2", "--end", "-0.3",
                 "0.4", "0.2", "--param", "angle", "--duration", "5", "--dt", "0.05",
                 "--out", str(tmp_path / "a.csv"))
     assert rc == 0 and d["max_joint_speed"]["r"] < 1e-12     # a circle about the base: r fixed
@@ -123,9 +115,9 @@ def test_trajectory_never_overwrites_an_input(capsys, tmp_path):
     assert rc == 2 and "differ" in capsys.readouterr().err
 
 
-def test_workspace(capsys, tmp_path):
+def test_workspace(run_cli, tmp_path):
     out = tmp_path / "ws.png"
-    rc, d = run(capsys, "workspace", "--out", str(out))
+    rc, d = run_cli("workspace", "--out", str(out))
     assert rc == 0 and d["points"] == 23 * 23 * 35
     assert d["z_range"] == pytest.approx([0.175, 0.855])
     # θ = 0, r = 0.71 gives x = 0.71; θ = π gives y = −D
@@ -133,9 +125,9 @@ def test_workspace(capsys, tmp_path):
     assert out.read_bytes()[:4] == b"\x89PNG"
 
 
-def test_demo(capsys, tmp_path):
+def test_demo(run_cli, tmp_path):
     # the identification step is exercised by tests/test_identification.py
-    rc, d = run(capsys, "demo", "--out", str(tmp_path / "demo"), "--only", "workspace,line,arc")
+    rc, d = run_cli("demo", "--out", str(tmp_path / "demo"), "--only", "workspace,line,arc")
     assert rc == 0 and list(d["steps"]) == ["workspace", "line", "arc"]
     for f in ("workspace.png", "line.csv", "line.png", "arc.csv", "arc.png"):
         assert (tmp_path / "demo" / f).stat().st_size > 0

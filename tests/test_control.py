@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import robotau_jax  # noqa: F401  (float64)
 from robotau_jax import metrics
-from robotau_jax.controllers import (CTC, PID, StateFeedback, hold_voltage, static_equilibrium,
-                                     thesis_state_gains)
+from robotau_jax.controllers import CTC, PID, StateFeedback
+from robotau_jax.design import thesis_state_gains
+from robotau_jax.equilibrium import hold_voltage, static_equilibrium
 from robotau_jax.models import Lagrange, Thesis
 from robotau_jax.params import preset
 from robotau_jax.references import StepReference
@@ -120,6 +120,7 @@ def short_problem():
 
 
 def test_loss_gradient_matches_finite_difference(short_problem):
+    from identification import evaluation as E
     from identification import tune as T
 
     prob = short_problem
@@ -138,6 +139,7 @@ def test_loss_gradient_matches_finite_difference(short_problem):
 
 
 def test_few_adam_steps_reduce_loss(short_problem):
+    from identification import evaluation as E
     from identification import tune as T
 
     _, hist = T.tune("pid", short_problem, steps=4, lr=0.05)
@@ -146,6 +148,7 @@ def test_few_adam_steps_reduce_loss(short_problem):
 
 # --- full-state feedback (θ1, θ2, link and rates per drive), LQI-initialised -----------------
 def test_full_state_lqi_stable_and_tracks_step(short_problem):
+    from identification import evaluation as E
     from identification import tune as T
     from robotau_jax.controllers import FullStateFeedback, drive_linearization, lqr_drive_gains
 
@@ -164,16 +167,17 @@ def test_full_state_lqi_stable_and_tracks_step(short_problem):
     np.testing.assert_allclose(np.asarray(u), np.asarray(prob.u_hold), atol=1e-9)
     np.testing.assert_allclose(np.asarray(dw), 0.0, atol=1e-9)
     # closed loop on the nonlinear plant: the 1 mm step within 0.5 s, little overshoot
-    m = T.evaluate("fsf", g, prob)["vertical"]
+    m = E.evaluate("fsf", g, prob)["vertical"]
     assert m["overshoot_pct"] < 5.0
     assert m["steady_state_error"] < 2e-5
     assert m["peak_voltage"] <= float(prob.p.Umaxv) + 1e-9
     # close to, and never below, what any controller within the voltage limit can do
-    lb = T.ise_lower_bound(prob, dt=2e-3, horizon=0.3)
+    lb = E.ise_lower_bound(prob, dt=2e-3, horizon=0.3)
     assert 0 < lb["lower_bound_ise"] < m["ise"] < 1.3 * lb["lower_bound_ise"]
 
 
 def test_full_state_gradient_matches_finite_difference(short_problem):
+    from identification import evaluation as E
     from identification import tune as T
 
     prob = short_problem

@@ -11,8 +11,8 @@ from robotau_jax.linearize import joint_block, linearize, poles
 from robotau_jax.models import Lagrange, Thesis, initial_state, thesis_reduced_vertical
 from robotau_jax.models.lagrange import autodiff_rhs
 from robotau_jax.params import PARAM_NAMES
-from robotau_jax.simulate import (SampledInput, SimulationError, run_checked, simulate,
-                                  step_input)
+from robotau_jax.inputs import SampledInput, step_input
+from robotau_jax.simulate import SimulationError, run_checked, simulate
 
 
 def _close_sets(got, want, rel):

@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import robotau_jax  # noqa: F401  (float64)
 from identification import emps as E
 
 DATA_DIR = E.default_data_dir()

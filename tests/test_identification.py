@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 from identification import identify as idf
-from identification.recording import (RecordOptions, closed_loop, load_recording, save_recording,
-                                      sidecar_path, synthesize)
+from identification import solve
+from identification.recording import load_recording, save_recording, sidecar_path
+from identification.replay import closed_loop
+from identification.synthesis import RecordOptions, synthesize
 from robotau_jax.params import preset
 
 TRUTH = dict(KT2v=2.4e4, c3v=0.04)
@@ -61,7 +63,7 @@ def test_resume_from_checkpoint(rec, tmp_path):
     Z0 = idf.start_points(prob.P, 2, 1.3, 0)
     kw = dict(optimizer="lm", max_iter=12, rtol=1e-6, atol=1e-8, lr=0.05, progress=False,
               fingerprint="test")
-    full = idf._run(prob, Z0, checkpoint=None, resume=False, callback=None, **kw)
+    full = solve.run(prob, Z0, checkpoint=None, resume=False, callback=None, **kw)
     ck = tmp_path / "ck.npz"
 
     def stop(it, z, loss):
@@ -69,15 +71,15 @@ def test_resume_from_checkpoint(rec, tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        idf._run(prob, Z0, checkpoint=ck, resume=False, callback=stop, **kw)
+        solve.run(prob, Z0, checkpoint=ck, resume=False, callback=stop, **kw)
     assert ck.exists()
-    again = idf._run(prob, Z0, checkpoint=ck, resume=True, callback=None, **kw)
+    again = solve.run(prob, Z0, checkpoint=ck, resume=True, callback=None, **kw)
     assert again["resumed"] and again["resumed_at"] == 2
     assert again["iterations"] == full["iterations"]
     np.testing.assert_allclose(again["Z"], full["Z"], rtol=0, atol=1e-12)
     np.testing.assert_allclose(again["hist_loss"], full["hist_loss"], rtol=1e-12)
     with pytest.raises(ValueError, match="different run"):
-        idf._run(prob, Z0, checkpoint=ck, resume=True, callback=None,
+        solve.run(prob, Z0, checkpoint=ck, resume=True, callback=None,
                  **{**kw, "fingerprint": "other"})
 
 

@@ -155,7 +155,7 @@ def test_workspace_grid_is_appendix_c():
 
 
 def test_workspace_plot(tmp_path):
-    from robotau_jax.kinematics import plot_workspace
+    from identification.plots import plot_workspace
 
     out = tmp_path / "ws.png"
     plot_workspace(workspace_grid(theta_step=math.pi / 4, r_step=0.1, z_step=0.2), out)

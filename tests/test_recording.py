@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from identification.csvio import DataError
-from identification.recording import (RecordOptions, load_recording, save_recording, sidecar_path,
-                                      synthesize)
+from identification.io import DataError
+from identification.recording import load_recording, save_recording, sidecar_path
+from identification.synthesis import RecordOptions, synthesize
 from identification.identify import parse_estimate
 from robotau_jax.params import preset
 

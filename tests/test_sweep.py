@@ -13,8 +13,9 @@ import jax
 import numpy as np
 import pytest
 
+import bench
+import numpy_model
 import robotau_jax  # noqa: F401  (float64)
-from identification import bench
 from identification import sweep as S
 from robotau_jax import preset
 from robotau_jax.models import Lagrange
@@ -123,9 +124,9 @@ def test_two_devices_equal_one():
 
 # --- the benchmark's baseline -----------------------------------------------------------------
 def test_numpy_rhs_equals_jax_rhs():
-    assert bench.rhs_check(MODEL, preset()) < 1e-9
+    assert numpy_model.rhs_check(MODEL, preset()) < 1e-9
     p = preset(KT2v=3e4, c2h=0.2, KT1b=5e3)
-    assert bench.rhs_check(MODEL, p, n=5, seed=7) < 1e-9
+    assert numpy_model.rhs_check(MODEL, p, n=5, seed=7) < 1e-9
 
 
 def test_scipy_and_batch_give_same_trajectories():
@@ -135,7 +136,7 @@ def test_scipy_and_batch_give_same_trajectories():
     links, ok, _ = jax.jit(lambda b: bench.solve_batch(MODEL, b, ts))(bp)
     assert np.asarray(ok).all()
     for k in range(2):
-        q, _ = bench.scipy_solve(S.member(bp, k), ts, "LSODA")
+        q, _ = numpy_model.scipy_solve(S.member(bp, k), ts, "LSODA")
         np.testing.assert_allclose(np.asarray(links)[k], q, atol=2e-6)
 
 

@@ -11,8 +11,9 @@ from robotau_jax import preset
 from robotau_jax.kinematics import fk, jacobian
 from robotau_jax.trajectory import (
     THESIS_ARC, THESIS_LINE, arc_trajectory, joint_trajectory, line_trajectory, lspb,
-    thesis_arc, thesis_line, write_csv, CSV_COLUMNS,
+    thesis_arc, thesis_line,
 )
+from identification.io import CSV_COLUMNS, write_trajectory_csv as write_csv
 
 _fk = jax.jit(jax.vmap(fk))
 _jac = jax.jit(jax.vmap(jacobian))

@@ -59,7 +59,7 @@ def cmd_place(args):
     import numpy as np
 
     from identification.cli import emit, CLIError
-    from robotau_jax.controllers import thesis_state_gains
+    from robotau_jax.design import thesis_state_gains
     from robotau_jax.params import preset
 
     if len(args.poles) != 3:
@@ -105,7 +105,7 @@ def appendix_g_step(p, K):
 
 
 def thesis_figures(p, K, plot_dir: Path) -> list[str]:
-    from robotau_jax._io import atomic_savefig, pyplot
+    from identification.io import atomic_savefig, pyplot
 
     res = appendix_g_step(p, K)["_arrays"]
     plt = pyplot()
@@ -131,9 +131,11 @@ def thesis_figures(p, K, plot_dir: Path) -> list[str]:
 def cmd_tune(args):
     import json
 
+    from identification import evaluation as E
     from identification import tune as T
+    from robotau_jax import design as D
     from identification.cli import emit, CLIError
-    from robotau_jax._io import atomic_write_text
+    from identification.io import atomic_write_text
 
     if args.robust < 0:
         raise CLIError("--robust N must be >= 0")
@@ -157,14 +159,16 @@ def cmd_tune(args):
 def compare(kind, prob, *, steps=40, lr=0.05, loss="ise", robust=0, spread=0.3, seed=0, clip=None):
     """Baseline (thesis design, or classical PID where the thesis design fails or does not
     exist) and the tuned controller on the same plant and step."""
+    from identification import evaluation as E
     from identification import tune as T
+    from robotau_jax import design as D
 
     baseline_kind, baseline_gains, note = baseline_for(prob)
-    base = T.evaluate(baseline_kind, baseline_gains, prob)
+    base = E.evaluate(baseline_kind, baseline_gains, prob)
     gains, hist = T.tune(kind, prob, steps=steps, lr=lr, loss=loss, robust=robust, spread=spread,
                          seed=seed, clip=clip)
-    tuned = T.evaluate(kind, gains, prob)
-    out = {"baseline": base, "tuned": tuned, "gains": T.gains_json(gains),
+    tuned = E.evaluate(kind, gains, prob)
+    out = {"baseline": base, "tuned": tuned, "gains": E.gains_json(gains),
            "baseline_design": note, "controller": kind, "model": prob.model_name,
            "step": {"q0": [float(v) for v in prob.q0], "q1": [float(v) for v in prob.q1],
                     "t_end_s": float(prob.ts[-1])},
@@ -174,28 +178,30 @@ def compare(kind, prob, *, steps=40, lr=0.05, loss="ise", robust=0, spread=0.3, 
         out["robust"] = {"n": robust, "spread": spread,
                          "note": "evaluated on the N plants tuned on (seed) and on N held-out "
                                  "plants (seed + 1)",
-                         "tuned_train_plants": T.evaluate_batch(kind, gains, prob, robust, spread, seed),
-                         "tuned": T.evaluate_batch(kind, gains, prob, robust, spread, seed + 1),
-                         "baseline": T.evaluate_batch(baseline_kind, baseline_gains, prob, robust,
+                         "tuned_train_plants": E.evaluate_batch(kind, gains, prob, robust, spread, seed),
+                         "tuned": E.evaluate_batch(kind, gains, prob, robust, spread, seed + 1),
+                         "baseline": E.evaluate_batch(baseline_kind, baseline_gains, prob, robust,
                                                       spread, seed + 1)}
     return out
 
 
 def baseline_for(prob):
     """The thesis's design where it applies and is stable on this plant, else classical PID."""
+    from identification import evaluation as E
     from identification import tune as T
+    from robotau_jax import design as D
 
     mask = prob.mask
     if mask[2] and not mask[:2].any():
-        g = T.thesis_gains(prob.p)
-        if T.is_stable_design("state", g, prob):
+        g = D.thesis_gains(prob.p)
+        if E.is_stable_design("state", g, prob):
             return "state", g, ("thesis design: K1 row 2 (place on the reduced model of this "
                                 "preset, poles -3.1 -6 -31) + K2 = 100 V/m")
         note = ("thesis design unstable on this plant (solve failed, diverged or did not come "
                 "to rest); baseline: classical PID")
     else:
         note = "the thesis designs only the vertical link; baseline: classical PID"
-    return "pid", T.classical_pid_gains(prob.p), note
+    return "pid", D.classical_pid_gains(prob.p), note
 
 
 # ---------------------------------------------------------------------------------------------
@@ -204,7 +210,9 @@ def cmd_track(args):
 
     import jax.numpy as jnp
 
+    from identification import evaluation as E
     from identification import tune as T
+    from robotau_jax import design as D
     from identification.cli import emit, CLIError
     from robotau_jax.params import preset
 
@@ -217,7 +225,7 @@ def cmd_track(args):
         gains = {k: jnp.asarray(v, float) for k, v in raw.get("gains", raw).items()}
     else:
         gains = T.initial_gains(args.controller, p)
-    out = T.track(args.controller, gains, args.path, p)
+    out = E.track(args.controller, gains, args.path, p)
     if isinstance(out, dict):
         raise CLIError("tracking simulation failed (solver error or divergence)")
     res, arrays = out
@@ -230,7 +238,7 @@ def cmd_track(args):
 
 
 def plot_tracking(a, path, title):
-    from robotau_jax._io import atomic_savefig, pyplot
+    from identification.io import atomic_savefig, pyplot
 
     plt = pyplot()
     fig, axs = plt.subplots(2, 2, figsize=(10, 7))

@@ -22,7 +22,8 @@ class Step(NamedTuple):
 
 
 def _workspace(outdir: Path, ctx: dict) -> dict:
-    from robotau_jax.kinematics import plot_workspace, workspace_grid
+    from identification.plots import plot_workspace
+    from robotau_jax.kinematics import workspace_grid
 
     ws = workspace_grid(ctx["params"])
     plot_workspace(ws, outdir / "workspace.png")
@@ -32,7 +33,9 @@ def _workspace(outdir: Path, ctx: dict) -> dict:
 def _reference(kind: str) -> Callable[[Path, dict], dict]:
     def run(outdir: Path, ctx: dict) -> dict:
         from identification.commands.kinematics import build_trajectory, sample_times, summarize
-        from robotau_jax.trajectory import THESIS_DURATION, plot_trajectory, write_csv
+        from identification.io import write_trajectory_csv as write_csv
+        from identification.plots import plot_trajectory
+        from robotau_jax.trajectory import THESIS_DURATION
 
         p = ctx["params"]
         traj = build_trajectory(kind, None, None, THESIS_DURATION, float(p.D),
@@ -50,9 +53,9 @@ def _reference(kind: str) -> Callable[[Path, dict], dict]:
 def _identify(outdir: Path, ctx: dict) -> dict:
     """The main job: identify the unknown stiffness, damping and inertia groups of the shipped
     (synthetic, labelled) recording ``data/robotau_synthetic_01.csv`` and compare with its truth."""
-    from identification.identify import demo
+    from identification.demo import identify_shipped
 
-    res = demo(outdir, quick=True)
+    res = identify_shipped(outdir, quick=True)
     res["files"] = [Path(res["result"]).name, Path(res["plot"]).name]
     return res
 

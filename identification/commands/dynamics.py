@@ -81,10 +81,11 @@ def run_simulate(args):
     import jax.numpy as jnp
     import numpy as np
 
-    from identification.csvio import read_table, write_table
+    from identification.io import read_table, write_table
     from robotau_jax.models import initial_state
-    from robotau_jax.models.layout import LINK, MOTOR, N_Q
-    from robotau_jax.simulate import SampledInput, run_checked, simulate, step_input
+    from robotau_jax.layout import LINK, MOTOR, N_Q
+    from robotau_jax.inputs import SampledInput, step_input
+    from robotau_jax.simulate import run_checked, simulate
 
     model, p = load_model_and_params(args)
     if args.input:
@@ -133,7 +134,7 @@ def run_simulate(args):
 
 
 def _plot_simulation(path, cols, title):
-    from robotau_jax._io import atomic_savefig, pyplot
+    from identification.io import atomic_savefig, pyplot
 
     plt = pyplot()
     fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
@@ -207,10 +208,11 @@ def run_figure22(args):
     import numpy as np
     from scipy.signal import lsim
 
-    from robotau_jax._io import atomic_savefig, pyplot
+    from identification.io import atomic_savefig, pyplot
     from robotau_jax.models import Thesis, initial_state, thesis_reduced_vertical
     from robotau_jax.params import preset
-    from robotau_jax.simulate import run_checked, simulate, step_input
+    from robotau_jax.inputs import step_input
+    from robotau_jax.simulate import run_checked, simulate
 
     p = preset("thesis_appendix_g")
     m = Thesis()

@@ -82,7 +82,7 @@ def plot_study(est, val, out, folder: Path) -> list[str]:
     import numpy as np
 
     from identification import emps as E
-    from robotau_jax._io import atomic_savefig, pyplot
+    from identification.io import atomic_savefig, pyplot
     from robotau_jax.emps_axis import Axis
 
     plt = pyplot()

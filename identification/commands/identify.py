@@ -65,15 +65,16 @@ def register(subparsers, parent):
 
 
 def _check_out(out: str, inputs) -> None:
-    for q in inputs:
-        if q is not None and Path(q).exists() and Path(out).resolve() == Path(q).resolve():
-            raise CLIError(f"{out}: refusing to overwrite an input file")
+    from identification.io import check_outputs
+
+    check_outputs([out], inputs)
 
 
 def cmd_record(args):
     from robotau_jax.params import load_params
 
-    from identification.recording import RecordOptions, save_recording, sidecar_path, synthesize
+    from identification.recording import save_recording, sidecar_path
+    from identification.synthesis import RecordOptions, synthesize
 
     _check_out(args.out, [args.params])
     if Path(args.out).suffix.lower() != ".csv":

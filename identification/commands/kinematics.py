@@ -75,7 +75,8 @@ def _ik(args) -> int:
 
 
 def _workspace(args) -> int:
-    from robotau_jax.kinematics import plot_workspace, workspace_grid
+    from identification.plots import plot_workspace
+    from robotau_jax.kinematics import workspace_grid
 
     p = _params(args)
     _check_outputs(args, [args.out])
@@ -92,16 +93,9 @@ def _workspace(args) -> int:
 
 def _check_outputs(args, outs) -> None:
     """Refuse to write over an input, or twice to one file."""
-    outs = [Path(o) for o in outs if o is not None]
-    resolved = [o.resolve() for o in outs]
-    if len(set(resolved)) != len(resolved):
-        raise CLIError(f"output files must differ, got {[str(o) for o in outs]}")
-    inputs = [Path(args.params).resolve()] if getattr(args, "params", None) else []
-    for o, ro in zip(outs, resolved):
-        if ro in inputs:
-            raise CLIError(f"refusing to overwrite the input file {o}")
-        if ro.is_dir():
-            raise CLIError(f"output {o} is a directory")
+    from identification.io import check_outputs
+
+    check_outputs(outs, [getattr(args, "params", None)])
 
 
 def build_trajectory(kind: str, start, end, duration: float, D: float, *, theta_ref: float,
@@ -144,7 +138,8 @@ def summarize(samples, params, **extra) -> dict:
 
 
 def _trajectory(args) -> int:
-    from robotau_jax.trajectory import plot_trajectory, write_csv
+    from identification.io import write_trajectory_csv as write_csv
+    from identification.plots import plot_trajectory
 
     p = _params(args)
     if not (math.isfinite(args.duration) and args.duration > 0):

@@ -1,10 +1,9 @@
-"""``robotau sweep`` (jit-batched parameter sweeps) and ``robotau bench`` (against scipy)."""
+"""``robotau sweep``: jit-batched parameter sweeps."""
 
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -58,22 +57,6 @@ def register(subparsers, parent) -> None:
     p.add_argument("--process-id", type=int)
     p.set_defaults(func=run_sweep)
 
-    b = subparsers.add_parser(
-        "bench", parents=[parent],
-        help="benchmark the jit-batched simulation against a scipy solve_ivp loop",
-        description="Times (a) a batch of forward simulations of the lagrange model (16 s PID "
-                    "tracking) against solve_ivp LSODA/RK45 looping over the same parameter sets "
-                    "with a hand-written NumPy right-hand side, (b) the reverse-mode gradient over "
-                    "one forward run, (c) its peak memory; writes docs/benchmarks.md.")
-    b.add_argument("--batch", type=int, default=256, help="parameter sets (default 256)")
-    b.add_argument("--scipy-subset", type=int, default=16,
-                   help="members timed with scipy, extrapolated to --batch (default 16)")
-    b.add_argument("--member-vmap", action="store_true",
-                   help="also time the sweep's per-member vmap (robotau sweep's path)")
-    b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--doc", default="docs/benchmarks.md", help="markdown report to write ('' = none)")
-    b.set_defaults(func=run_bench)
-
 
 def _floats3(text: str, what: str) -> tuple[float, float, float]:
     try:
@@ -88,7 +71,7 @@ def _floats3(text: str, what: str) -> tuple[float, float, float]:
 
 
 def _joint_value(text: str, flag: str) -> tuple[str, float]:
-    from robotau_jax.simulate import joint_index
+    from robotau_jax.inputs import joint_index
 
     if "=" not in text:
         raise CLIError(f"{flag} {text!r}: expected JOINT=VALUE (e.g. vertical=5)")
@@ -116,7 +99,7 @@ def _member_fn(args, model):
 
     gains = dict(kp=_floats3(args.kp, "kp"), ki=_floats3(args.ki, "ki"), kd=_floats3(args.kd, "kd"))
     if args.input:
-        from identification.csvio import read_table
+        from identification.io import read_table
 
         tab = read_table(args.input, ("t",), ("u_b", "u_h", "u_v", "theta", "r", "z"),
                          allow_other=False)
@@ -157,7 +140,7 @@ def run_sweep(args) -> int:
 
     import robotau_jax  # noqa: F401  (float64)
     from identification import sweep as S
-    from identification.csvio import write_table
+    from identification.io import write_table
     from robotau_jax.models import get_model
     from robotau_jax.params import load_params, preset
 
@@ -203,7 +186,7 @@ def run_sweep(args) -> int:
 
 
 def _plot(path, specs, values, res, metric, *, grid: bool, log: bool) -> None:
-    from robotau_jax._io import atomic_savefig, pyplot
+    from identification.io import atomic_savefig, pyplot
 
     plt = pyplot()
     z = np.where(res["ok"].astype(bool), res[metric], np.nan)
@@ -240,32 +223,6 @@ def _plot(path, specs, values, res, metric, *, grid: bool, log: bool) -> None:
     ax.set_title(f"robotau sweep: {metric}")
     atomic_savefig(fig, path)
     plt.close(fig)
-
-
-def run_bench(args) -> int:
-    import robotau_jax  # noqa: F401
-    from identification import bench
-
-    if args.batch < 1:
-        raise CLIError("--batch must be at least 1")
-    if args.scipy_subset < 1:
-        raise CLIError("--scipy-subset must be at least 1")
-
-    def log(s):
-        print(f"robotau bench: {s}", file=sys.stderr, flush=True)
-
-    res = bench.run(args.batch, scipy_subset=args.scipy_subset, seed=args.seed, log=log,
-                    member_vmap=args.member_vmap)
-    if args.doc:
-        bench.write_markdown(res, Path(args.doc))
-        res["doc"] = args.doc
-    text = "\n".join([
-        f"batch {res['batch']}: diffrax {res['diffrax_s']:.2f} s, scipy LSODA {res['scipy_lsoda_s']:.1f} s, "
-        f"RK45 {res['scipy_rk45_s']:.1f} s -> {res['speedup_vs_lsoda']:.0f}x vs LSODA",
-        f"gradient / forward: {res['grad_over_forward']:.2f}x, peak memory {res['grad_peak_mem_mb']:.1f} MB",
-    ])
-    emit(args, res, text)
-    return 0
 
 
 __all__ = ["register"]

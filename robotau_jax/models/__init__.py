@@ -9,7 +9,7 @@ for the other:
 """
 
 from .lagrange import Lagrange
-from .layout import LINK, MOTOR, N_Q, Q_NAMES, SHAFT, initial_state, rest_state
+from ..layout import LINK, MOTOR, N_Q, Q_NAMES, SHAFT, initial_state, rest_state
 from .thesis import Thesis, thesis_reduced_vertical
 
 MODELS = {"lagrange": Lagrange, "thesis": Thesis}

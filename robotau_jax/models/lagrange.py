@@ -8,7 +8,7 @@ with M = ∂²T/∂q̇² (diagonal but for the θ–r coupling m2·D), Q_el = �
 damping of the Rayleigh function F, the motor torque of eq. 44 on each motor shaft
 (or Kt·i with armature inductance), and optional smooth Coulomb friction
 ``Fc·tanh(ẋ/v_eps)`` on each link. This is what the thesis's eqs. 77–79 should have been
-(notes, errata 4–5): it keeps the KT2h·rp3h and KT2v·rp3v belt couplings.
+(docs/model.md, errata 4–5): it keeps the KT2h·rp3h and KT2v·rp3v belt couplings.
 
 The equations are written out for speed; ``tests/test_dynamics.py`` checks them against
 :func:`autodiff_rhs`, which derives them from T, V and F by automatic differentiation.
@@ -23,7 +23,7 @@ from jaxtyping import Array, Float
 
 from .. import belt, friction, motor, rigid_body
 from ..params import JOINTS, Params
-from .layout import LINK, MOTOR, N_Q
+from ..layout import LINK, MOTOR, N_Q
 
 
 def _link_masses(p: Params):
@@ -50,16 +50,16 @@ class Lagrange(eqx.Module):
 
     def _voltages(self, p: Params, u):
         if self.voltage_limit:
-            u = motor.saturate(u, jnp.stack([p.Umaxb, p.Umaxh, p.Umaxv]))
+            u = motor.saturate(u, p.stack("Umax"))
         return u
 
     def motor_torques(self, p: Params, y, u) -> Float[Array, "3"]:
         """Electromagnetic torque on each motor shaft [N·m]."""
         u = self._voltages(p, u)
-        kt = jnp.stack([p.Ktb, p.Kth, p.Ktv])
+        kt = p.stack("Kt")
         if self.inductance:
             return kt * y[2 * N_Q:]
-        ra = jnp.stack([p.Rab, p.Rah, p.Rav])
+        ra = p.stack("Ra")
         omega = y[N_Q:][jnp.array(MOTOR)]
         return motor.torque_quasi_static(u, omega, kt, ra)
 
@@ -75,7 +75,7 @@ class Lagrange(eqx.Module):
         link = jnp.array(LINK)
         f = f.at[link].add(-rigid_body.coriolis(p, q[link], qd[link]) - rigid_body.gravity(p, q[link]))
         if self.coulomb:
-            fc = jnp.stack([p.Fcb, p.Fch, p.Fcv])
+            fc = p.stack("Fc")
             f = f.at[link].add(-friction.coulomb(fc, qd[link], self.v_eps))
         return f
 
@@ -115,8 +115,8 @@ class Lagrange(eqx.Module):
             i = y[2 * N_Q:]
             omega = qd[jnp.array(MOTOR)]
             dy.append(motor.current_rate(
-                i, self._voltages(p, u), omega, jnp.stack([p.Ktb, p.Kth, p.Ktv]),
-                jnp.stack([p.Rab, p.Rah, p.Rav]), jnp.stack([p.Lab, p.Lah, p.Lav])))
+                i, self._voltages(p, u), omega, p.stack("Kt"),
+                p.stack("Ra"), p.stack("La")))
         return jnp.concatenate(dy)
 
     # --- energy, for tests and for anyone checking the physics ---------------------------
@@ -127,7 +127,7 @@ class Lagrange(eqx.Module):
         for k, j in enumerate(JOINTS):
             t = t + belt.kinetic(p, j, *qd[3 * k:3 * k + 3])
         if self.inductance:
-            t = t + 0.5 * jnp.sum(jnp.stack([p.Lab, p.Lah, p.Lav]) * y[2 * N_Q:] ** 2)
+            t = t + 0.5 * jnp.sum(p.stack("La") * y[2 * N_Q:] ** 2)
         return t
 
     def potential(self, p: Params, y):

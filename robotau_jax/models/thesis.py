@@ -12,7 +12,7 @@ stage: preset ``thesis_appendix_g``), and Kb = Kt:
     r, z:  (Jp2+Jp3)θ̈2 + c2·θ̇2 − KT2·x − KT1(θ1/i − θ2) = 0
            (Jp4/rp4² + m2)ẍ + (c3/rp4²)ẋ + KT2·x [+ m2D·θ̈ − m2·r·θ̇²  (r)] [+ m2·g  (z)] = 0
 
-The −KT2·x / +KT2·x terms are where the belt coupling was lost (notes, erratum 5): the
+The −KT2·x / +KT2·x terms are where the belt coupling was lost (docs/model.md, erratum 5): the
 carriage does not feel the motor. This model is wrong on purpose; use ``lagrange``.
 """
 
@@ -24,7 +24,7 @@ from jaxtyping import Array, Float
 
 from .. import motor
 from ..params import Params
-from .layout import LINK, N_Q
+from ..layout import LINK, N_Q
 
 
 class Thesis(eqx.Module):
@@ -41,7 +41,7 @@ class Thesis(eqx.Module):
         t1b, t2b, th, t1h, t2h, r, t1v, t2v, z = q
         w1b, w2b, thd, w1h, w2h, rd, w1v, w2v, zd = qd
         if self.voltage_limit:
-            u = motor.saturate(u, jnp.stack([p.Umaxb, p.Umaxh, p.Umaxv]))
+            u = motor.saturate(u, p.stack("Umax"))
         ub, uh, uv = u
 
         def motor_row(Jm, Jp1, cm, c1, Kt, Ra, KT1, i, t1, t2, w1, U):
@@ -84,7 +84,7 @@ def thesis_reduced_vertical(p: Params) -> tuple[Float[Array, "3 3"], Float[Array
     well; the program, which produced Tabela 8, does not). A as eq. 94; B keeps the two
     non-zero columns of eq. 95, with the Uv entry as eq. 89 and Apêndice G write it,
     Kt/(Mc1v·Ra) (eq. 95's −Kc2v/Cc2v is a misprint). The substitution
-    z = rp4v·θ2v (eq. 83) behind it contradicts eq. 68 (notes, erratum 6), which is where
+    z = rp4v·θ2v (eq. 83) behind it contradicts eq. 68 (docs/model.md, erratum 6), which is where
     the unstable pole +41.8 of Tabela 8 comes from.
     """
     a = p.rp4v

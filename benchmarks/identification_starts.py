@@ -1,6 +1,6 @@
-"""The identification floors of issue 5, measured; writes docs/identification.md.
+"""Identification from random starts, measured; writes docs/identification.md.
 
-    python benchmarks/identification_floors.py [--starts 20] [--seed 2027] [--max-iter 120]
+    python benchmarks/identification_starts.py [--starts 20] [--seed 2027] [--max-iter 120]
 
 1. A fresh noisy synthetic recording (``robotau record`` defaults, seed ``--seed``, one not
    used while developing) of the shipped true parameters ``data/robotau_synthetic_01_true_params.json``.
@@ -9,7 +9,7 @@
    its own guess, not on the truth), run one after the other with one compiled solver.
 3. Per start, from its own Gauss–Newton covariance and SVD: which groups are identifiable
    (relative std < 0.5 %), and whether every one of them is within 2 % of the truth and within
-   ±3 of its own σ. Floor: ≥ 90 % of the starts pass.
+   ±3 of its own σ. Reported: the fraction of the starts that pass.
 4. Wall time of one start, optimistix LM (forward-mode Jacobian) against
    ``scipy.optimize.least_squares`` (trf, 2-point finite-difference Jacobian) on the same
    residuals with the same simulation tolerances, from the same start.
@@ -32,9 +32,14 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
 
 from identification import identify as idf  # noqa: E402
-from identification.recording import RecordOptions, load_recording, save_recording, synthesize  # noqa: E402
+from identification import solve  # noqa: E402
+from identification.recording import load_recording, save_recording  # noqa: E402
+from identification.synthesis import RecordOptions, synthesize  # noqa: E402
 from robotau_jax.params import load_params  # noqa: E402
 
 TRUTH = ROOT / "data" / "robotau_synthetic_01_true_params.json"
@@ -54,7 +59,7 @@ def main(argv=None):
     ap.add_argument("--scipy-budget-s", type=float, default=900.0,
                     help="wall-time budget of the scipy run (its ratio is then a lower bound)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "identification.md"))
-    ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "identification_floors.json"))
+    ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "identification_starts.json"))
     ap.add_argument("--workdir", default=None)
     ap.add_argument("--skip-scipy", action="store_true")
     ap.add_argument("--diff-step", type=float, default=1e-4,
@@ -74,7 +79,7 @@ def main(argv=None):
         out = json.loads(Path(args.json_out).read_text())
         write_markdown(Path(args.out), out, [idf.group_name(g) for g in idf.BASE_GROUPS_UNKNOWN])
         return
-    cmd = "python benchmarks/identification_floors.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = "python benchmarks/identification_starts.py " + " ".join(argv if argv is not None else sys.argv[1:])
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="robotau_floors_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -83,7 +88,7 @@ def main(argv=None):
     rec_path = work / "floors_recording.csv"
     if not rec_path.exists():
         cols, meta = synthesize(truth, seed=args.seed, opts=RecordOptions(
-            notes=f"floors recording, seed {args.seed}"), progress=lambda e: log(f"record: {e}"))
+            notes=f"identification-starts recording, seed {args.seed}"), progress=lambda e: log(f"record: {e}"))
         save_recording(rec_path, cols, meta)
     t_record = time.perf_counter() - t0
     rec = load_recording(rec_path)
@@ -105,7 +110,7 @@ def main(argv=None):
     for i in range(lo, min(hi, args.starts)):
         if start_file(i).exists():
             continue
-        run = idf._run(prob, Z0[i:i + 1], optimizer="lm", max_iter=args.max_iter, rtol=1e-6, atol=1e-8,
+        run = solve.run(prob, Z0[i:i + 1], optimizer="lm", max_iter=args.max_iter, rtol=1e-6, atol=1e-8,
                        lr=0.05, checkpoint=work / f"floors_{i}.ckpt.npz", resume=True, progress=True,
                        callback=None, fingerprint=prob.fingerprint(extra=("floors", i, Z0[i].tolist())),
                        prior_center=Z0[i:i + 1])
@@ -178,9 +183,9 @@ def compare_scipy(prob, z0, max_iter, max_nfev, diff_step, budget_s):
     w = 1.0 / idf.PRIOR_SIGMA
     f = jax.jit(lambda z: jnp.concatenate([prob.residual(z, forward=False), w * (z - jnp.asarray(z0))]))
     f(jnp.asarray(z0)).block_until_ready()      # both compiled before timing (ours: by the floors runs)
-    idf._solver_functions(prob, "lm", 1e-6, 1e-8, 0.05, w)
+    solve._solver_functions(prob, "lm", 1e-6, 1e-8, 0.05, w)
     t = time.perf_counter()
-    ours = idf._run(prob, z0[None, :], optimizer="lm", max_iter=max_iter, rtol=1e-6, atol=1e-8, lr=0.05,
+    ours = solve.run(prob, z0[None, :], optimizer="lm", max_iter=max_iter, rtol=1e-6, atol=1e-8, lr=0.05,
                     checkpoint=None, resume=False, progress=True, callback=None, fingerprint="scipy-cmp",
                     prior_center=z0[None, :])
     t_ours = time.perf_counter() - t
@@ -265,8 +270,8 @@ structural sums.
 
 def write_markdown(path: Path, out: dict, names):
     lines = ["# Identification of the unknown drive parameters", "", *METHOD.splitlines(), "",
-             "# Identification floors (measured)", "",
-             "Generated by `benchmarks/identification_floors.py`; every number below comes from the run it "
+             "# Identification from random starts (measured)", "",
+             "Generated by `benchmarks/identification_starts.py`; every number below comes from the run it "
              "describes. Command:", "", "```", out["command"], "```", "",
              f"Machine: {out['machine']}.", "",
              "## Recovery from starts off by up to a factor 3", "",
@@ -276,7 +281,7 @@ def write_markdown(path: Path, out: dict, names):
              "parameters log-uniformly within ×[1/3, 3] of the truth and is identified on its own "
              "(its weak prior is centred on its own guess). A start passes when every group its own "
              "analysis calls identifiable (relative σ < 0.5 %) is within 2 % of the truth and within ±3σ.", "",
-             f"**Passed: {out['passed']}/{out['starts']} starts ({100 * out['pass_fraction']:.0f} %; floor 90 %).** "
+             f"**Passed: {out['passed']}/{out['starts']} starts ({100 * out['pass_fraction']:.0f} %).** "
              f"Wall time of the {out['starts']} identifications (sum over starts): "
              f"{out['multistart_wall_s']:.0f} s.", *([out["run_notes"], ""] if out.get("run_notes") else [])]
     # per group summary

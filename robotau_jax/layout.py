@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..params import JOINTS, Params
+from .params import JOINTS, Params
 
 N_Q = 9
 Q_NAMES = ("theta_mb", "theta_2b", "theta", "theta_mh", "theta_2h", "r",
@@ -13,6 +15,10 @@ Q_NAMES = ("theta_mb", "theta_2b", "theta", "theta_mh", "theta_2h", "r",
 MOTOR = (0, 3, 6)   # motor shafts θ1b, θ1h, θ1v
 SHAFT = (1, 4, 7)   # intermediate shafts θ2b, θ2h, θ2v
 LINK = (2, 5, 8)    # links θ, r, z
+
+# Mid-workspace (θ at the centre of [0, π], r and z at 0.5 m): where linearizations, step
+# responses and benchmarks are taken unless told otherwise.
+OPERATING_POINT = (math.pi / 2, 0.5, 0.5)
 
 
 def drive_coordinates(p: Params, link: Float[Array, "3"]) -> Float[Array, "9"]:
@@ -23,8 +29,7 @@ def drive_coordinates(p: Params, link: Float[Array, "3"]) -> Float[Array, "9"]:
     """
     th, r, z = link
     th2 = jnp.stack([p.ib * th, r / p.rp3h, z / p.rp3v])
-    i = jnp.stack([p.ib, p.ih, p.iv])
-    th1 = i * th2
+    th1 = p.stack("i") * th2
     return jnp.stack([th1[0], th2[0], th, th1[1], th2[1], r, th1[2], th2[2], z])
 
 
@@ -34,7 +39,7 @@ def rest_state(p: Params, link, *, n_extra: int = 0) -> Float[Array, "n"]:
     return jnp.concatenate([q, jnp.zeros(N_Q + n_extra)])
 
 
-def initial_state(model, p: Params, link=(jnp.pi / 2, 0.5, 0.5), link_velocity=(0.0, 0.0, 0.0)):
+def initial_state(model, p: Params, link=OPERATING_POINT, link_velocity=(0.0, 0.0, 0.0)):
     """A state for ``model`` at link positions/velocities, belts unstretched, motors in step."""
     link = jnp.asarray(link, dtype=float)
     q = drive_coordinates(p, link)
@@ -42,5 +47,5 @@ def initial_state(model, p: Params, link=(jnp.pi / 2, 0.5, 0.5), link_velocity=(
     return jnp.concatenate([q, qd, jnp.zeros(model.n_y - 2 * N_Q)])
 
 
-__all__ = ["JOINTS", "LINK", "MOTOR", "N_Q", "Q_NAMES", "SHAFT", "drive_coordinates",
+__all__ = ["JOINTS", "LINK", "MOTOR", "N_Q", "OPERATING_POINT", "Q_NAMES", "SHAFT", "drive_coordinates",
            "initial_state", "rest_state"]

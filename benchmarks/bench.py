@@ -1,4 +1,8 @@
-r"""``robotau bench``: our jit + vmap batch against a scipy loop, gradient cost and memory.
+r"""Our jit + vmap batch against a scipy loop, gradient cost and memory.
+
+    python benchmarks/bench.py --batch 256 --member-vmap [--json] [--doc docs/benchmarks.md]
+
+writes ``docs/benchmarks.md``; ``benchmarks/bench_result.json`` is that run's ``--json`` output.
 
 The task (the same for every solver)
 ------------------------------------
@@ -6,15 +10,15 @@ The full ``lagrange`` model (18 states) under the PID of ``identification.sweep`
 states, gains ``PID_KP/KI/KD``, gravity feedforward) tracking the out-and-back reference
 ``q(t) = q0 + Δ·(1 − cos(2πt/16))/2`` from ``q0 = (π/2, 0.5 m, 0.5 m)`` with
 ``Δ = (0.3 rad, 0.05 m, 0.05 m)`` for 16 s, started at the static equilibrium under gravity
-(:func:`robotau_jax.controllers.static_equilibrium`), saved at 100 Hz (1601 samples). The ``batch``
+(:func:`robotau_jax.equilibrium.static_equilibrium`), saved at 100 Hz (1601 samples). The ``batch``
 parameter sets are log-uniform draws in [×0.5, ×2] of nominal of every belt stiffness and
 damping (KT1j, KT2j, cmj, c1j, c2j, c3j; 18 parameters), the unknowns engineers sweep.
 
 (a) Forward batch. Ours: one ``jit`` of the whole batch (:func:`solve_batch`). The scipy
 baseline: ``solve_ivp`` (LSODA, RK45) in a loop over the same parameter sets, with a plain
-NumPy right-hand side written out by hand from the same equations (:func:`numpy_rhs`, checked
-against the JAX model to ~1e-10 relative), same rtol = 1e-6 and atol = 1e-8, ``t_eval`` at the
-same samples. Accuracy is matched and reported: each solver's largest link-position error
+NumPy right-hand side written out by hand from the same equations (``numpy_model.numpy_rhs``,
+checked against the JAX model to ~1e-10 relative), same rtol = 1e-6 and atol = 1e-8, ``t_eval``
+at the same samples. Accuracy is matched and reported: each solver's largest link-position error
 against a tight reference (DOP853, rtol 1e-10) on the first members.
 
 (b) Reverse-mode gradient of ``mean((q_link − q_ref)²)`` with respect to every ``Params`` leaf
@@ -32,37 +36,41 @@ not by the run length.
 
 from __future__ import annotations
 
+import argparse
+import json
 import math
 import os
 import platform
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
-import diffrax
 import jax
-import jax.numpy as jnp
-import numpy as np
-from jax.sharding import PartitionSpec
 
-from robotau_jax.controllers import static_equilibrium
-from robotau_jax.models import Lagrange
-from robotau_jax.models.layout import LINK
-from robotau_jax.params import Params, preset
-from robotau_jax.simulate import simulate
-from robotau_jax.stability import max_stable_step
+# Every comparison here is at rtol 1e-6 and to ~1e-10 relative: double precision throughout.
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(Path(__file__).resolve().parent))   # numpy_model, beside this file
 
-from . import sweep as S
+import diffrax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import PartitionSpec  # noqa: E402
 
-
-def _held(p: Params):
-    """The benchmark's start: the lagrange model at rest, holding TRACK_Q0 against gravity."""
-    return static_equilibrium(Lagrange(), p, S.TRACK_Q0)[0]
+from identification import sweep as S  # noqa: E402
+from numpy_model import ATOL, RTOL, rhs_check, scipy_solve  # noqa: E402
+from robotau_jax.equilibrium import static_equilibrium  # noqa: E402
+from robotau_jax.models import LINK, Lagrange  # noqa: E402
+from robotau_jax.params import Params, preset  # noqa: E402
+from robotau_jax.simulate import simulate  # noqa: E402
+from robotau_jax.stability import max_stable_step  # noqa: E402
 
 SWEPT = tuple(f"{n}{j}" for n in ("KT1", "KT2", "cm", "c1", "c2", "c3") for j in "bhv")
 FD_CHECKED = ("KT2h", "c3h", "Jp4h", "m2", "KT1b")   # part (b)'s gradient against central differences
 FD_REL_STEP = 1e-4
-RTOL, ATOL = 1e-6, 1e-8
 N_SAMPLES = 1601   # 100 Hz over 16 s
+MAX_STEPS = 50_000
+PROG = "bench"     # prefix of the progress and error lines on stderr
 
 
 def parameter_sets(n: int, seed: int = 0, base: Params | None = None) -> dict[str, np.ndarray]:
@@ -81,7 +89,7 @@ def _member_norm(err):
     return jnp.max(per)
 
 
-def solve_batch(model, batched: Params, ts, *, rtol=RTOL, atol=ATOL, max_steps=50_000):
+def solve_batch(model, batched: Params, ts, *, rtol=RTOL, atol=ATOL, max_steps=MAX_STEPS):
     r"""Closed-loop tracking of every member in one ``diffeqsolve`` (vmapped vector field).
 
     The batch is one ODE of shape (B, 18) + (B, 3): ``jax.vmap`` of the model and the PID
@@ -118,7 +126,7 @@ def solve_batch(model, batched: Params, ts, *, rtol=RTOL, atol=ATOL, max_steps=5
 def batch_solver(model, ts, devices=None):
     """``jit(shard_map(solve_batch))``: each device solves its shard of the batch as one ODE.
 
-    The batch must divide by the device count (``robotau bench`` uses one device unless
+    The batch must divide by the device count (this script uses one device unless
     ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` or real accelerators say otherwise).
     """
     mesh = S.make_mesh(devices)
@@ -132,7 +140,7 @@ def batch_solver(model, ts, devices=None):
                                  check_vma=False))
 
 
-def tracking_loss_fn(model, ts, *, adjoint=None, max_steps=50_000, dtmax=None):
+def tracking_loss_fn(model, ts, *, adjoint=None, max_steps=MAX_STEPS, dtmax=None):
     """``p -> mean((q_link − q_ref)²)`` for one member (the loss of benchmark part b)."""
     ts = jnp.asarray(ts, float)
 
@@ -146,130 +154,7 @@ def tracking_loss_fn(model, ts, *, adjoint=None, max_steps=50_000, dtmax=None):
     return loss
 
 
-# --- the baseline: a hand-written NumPy right-hand side --------------------------------------
-def numpy_params(p: Params) -> dict:
-    """Per-joint NumPy vectors (order b, h, v) and scalars, computed once per parameter set."""
-    g = lambda name: np.array([float(getattr(p, name + j)) for j in "bhv"])  # noqa: E731
-    m2, D = float(p.m2), float(p.D)
-    rp4 = g("rp4")
-    s4 = np.array([1.0, 1.0 / rp4[1] ** 2, 1.0 / rp4[2] ** 2])   # pulley-4 rate per link rate, squared
-    i = g("i")
-    rp3 = g("rp3")
-    P = dict(
-        i=i, rp3=rp3, KT1=g("KT1"), KT2=g("KT2"), Kt=g("Kt"), Ra=g("Ra"),
-        c1=g("cm") + g("c1"), c2=g("c2"), c3=g("c3") * s4,
-        J1=g("Jm") + g("Jp1"), J2=g("Jp2") + g("Jp3"), J3=g("Jp4") * s4,
-        m2=m2, D=D, g=float(p.g), Izz=float(p.Izz1) + float(p.Izz2),
-        # PID (link units through the nominal ratio), gravity feedforward, limits
-        N=np.array([i[0] ** 2, i[1] / rp3[1], i[2] / rp3[2]]),
-        kp=np.array(S.PID_KP), ki=np.array(S.PID_KI), kd=np.array(S.PID_KD), kaw=20.0,
-        umax=g("Umax"),
-        uff=np.array([0.0, 0.0, float(p.Rav) * m2 * float(p.g) * rp3[2] / (i[2] * float(p.Ktv))]),
-        q0=np.array(S.TRACK_Q0), dq=np.array(S.TRACK_DQ), w=2.0 * math.pi / S.TRACK_T,
-    )
-    return P
-
-
-def numpy_model_rhs(P: dict, y: np.ndarray, u: np.ndarray) -> np.ndarray:
-    r"""dy/dt of the 18-state Lagrange model in plain NumPy (independent of the JAX code).
-
-    Per joint (θ1, θ2, x) with belt stretches e1 = θ2 − θ1/i and e2 = x − θ2/i (base) or
-    rp3·θ2 − x (carriages): elastic forces [KT1·e1/i, −KT1·e1 + KT2·e2/i, −KT2·e2] (base),
-    [KT1·e1/i, −KT1·e1 − rp3·KT2·e2, KT2·e2] (carriages); viscous −c·q̇; motor Kt(U − Kt·θ̇1)/Ra;
-    arm: Coriolis −2·m2·r·ṙ·θ̇ on θ, +m2·r·θ̇² on r, gravity −m2·g on z; mass matrix diagonal
-    but for the θ–r term m2·D.
-    """
-    q = y[:9].reshape(3, 3)       # rows: joints b, h, v; columns: θ1, θ2, x
-    qd = y[9:].reshape(3, 3)
-    th1, th2, x = q[:, 0], q[:, 1], q[:, 2]
-    i, KT1, KT2, rp3 = P["i"], P["KT1"], P["KT2"], P["rp3"]
-    e1 = th2 - th1 / i
-    k1 = KT1 * e1
-    f = np.empty((3, 3))
-    f[:, 0] = k1 / i + P["Kt"] * (u - P["Kt"] * qd[:, 0]) / P["Ra"] - P["c1"] * qd[:, 0]
-    e2b = x[0] - th2[0] / i[0]
-    k2 = KT2[1:] * (rp3[1:] * th2[1:] - x[1:])
-    f[0, 1] = -k1[0] + KT2[0] * e2b / i[0]
-    f[0, 2] = -KT2[0] * e2b
-    f[1:, 1] = -k1[1:] - rp3[1:] * k2
-    f[1:, 2] = k2
-    f[:, 1] -= P["c2"] * qd[:, 1]
-    f[:, 2] -= P["c3"] * qd[:, 2]
-    m2, D = P["m2"], P["D"]
-    r, thd, rd = x[1], qd[0, 2], qd[1, 2]
-    f[0, 2] -= 2.0 * m2 * r * rd * thd
-    f[1, 2] += m2 * r * thd * thd
-    f[2, 2] -= m2 * P["g"]
-    M = np.column_stack([P["J1"], P["J2"], P["J3"]])
-    M[0, 2] += P["Izz"] + m2 * (D * D + r * r)
-    M[1, 2] += m2
-    M[2, 2] += m2
-    qdd = f / M
-    a, b, mD = M[0, 2], M[1, 2], m2 * D
-    det = a * b - mD * mD
-    qdd[0, 2] = (b * f[0, 2] - mD * f[1, 2]) / det
-    qdd[1, 2] = (a * f[1, 2] - mD * f[0, 2]) / det
-    return np.concatenate([y[9:], qdd.ravel()])
-
-
-def numpy_pid(P: dict, t: float, y: np.ndarray, xi: np.ndarray):
-    """PID on the motor encoders with anti-windup (same law as ``controllers.PID``)."""
-    c = np.cos(P["w"] * t)
-    s = np.sin(P["w"] * t)
-    qref = P["q0"] + P["dq"] * 0.5 * (1.0 - c)
-    qdref = P["dq"] * (0.5 * P["w"]) * s
-    N = P["N"]
-    e = qref - y[[0, 3, 6]] / N
-    ed = qdref - y[[9, 12, 15]] / N
-    u_raw = P["kp"] * e + xi + P["kd"] * ed + P["uff"]
-    u = np.clip(u_raw, -P["umax"], P["umax"])
-    return u, P["ki"] * e + P["kaw"] * (u - u_raw)
-
-
-def numpy_rhs(t: float, s: np.ndarray, P: dict) -> np.ndarray:
-    """Closed loop, state (y(18), PID integrators(3)), for ``scipy.integrate.solve_ivp``."""
-    y, xi = s[:18], s[18:]
-    u, dx = numpy_pid(P, t, y, xi)
-    return np.concatenate([numpy_model_rhs(P, y, u), dx])
-
-
-def scipy_solve(p: Params, ts: np.ndarray, method: str, rtol=RTOL, atol=ATOL):
-    """One member with ``solve_ivp``; returns link positions (n, 3) and the RHS call count."""
-    from scipy.integrate import solve_ivp
-
-    P = numpy_params(p)
-    y0 = np.concatenate([np.asarray(_held(p)), np.zeros(3)])
-    sol = solve_ivp(numpy_rhs, (ts[0], ts[-1]), y0, method=method, t_eval=ts, args=(P,),
-                    rtol=rtol, atol=atol)
-    if not sol.success:
-        raise RuntimeError(f"solve_ivp({method}) failed: {sol.message}")
-    return sol.y[list(LINK)].T, sol.nfev
-
-
-def rhs_check(model, p: Params, n: int = 20, seed: int = 1) -> float:
-    """Largest relative difference of :func:`numpy_rhs` and the JAX closed loop at random states."""
-    rng = np.random.default_rng(seed)
-    ctrl = S.tracking_controller(p)
-    P = numpy_params(p)
-
-    @jax.jit
-    def jax_rhs(t, y, x):
-        u, dx = ctrl(t, y, x)
-        return jnp.concatenate([model(p, y, u), dx])
-
-    y0 = np.asarray(_held(p))
-    worst = 0.0
-    for _ in range(n):
-        t = rng.uniform(0, S.TRACK_T)
-        y = y0 + rng.normal(size=18) * np.r_[np.full(9, 1e-3), np.full(9, 0.1)]
-        x = rng.normal(size=3)
-        a = np.asarray(jax_rhs(t, y, x))
-        b = numpy_rhs(t, np.r_[y, x], P)
-        worst = max(worst, float(np.max(np.abs(a - b) / (np.abs(a) + 1e-9 * np.max(np.abs(a))))))
-    return worst
-
-
-# --- the benchmark ---------------------------------------------------------------------------
+# --- timing and memory -----------------------------------------------------------------------
 def _time(fn: Callable, *args, repeat: int = 1):
     best, out = math.inf, None
     for _ in range(repeat):
@@ -302,57 +187,79 @@ def machine() -> str:
             f"({jax.default_backend()}, {jax.device_count()} device(s)), diffrax {diffrax.__version__}")
 
 
+# --- the benchmark, one part per function ----------------------------------------------------
 def run(batch: int = 256, *, scipy_subset: int = 16, seed: int = 0, model=None,
         log: Callable[[str], None] = lambda s: None, grad_checkpoints: int | None = None,
         member_vmap: bool = True) -> dict:
     """Run parts (a)–(c); ``scipy_subset`` members are timed per scipy method and extrapolated."""
     import scipy
-    from scipy.integrate import solve_ivp
-
-    from robotau_jax.models import Lagrange
 
     model = Lagrange() if model is None else model
     base = preset()
     ts = np.linspace(0.0, S.TRACK_T, N_SAMPLES)
-    vals = parameter_sets(batch, seed, base)
-    batched = jax.tree.map(jnp.asarray, S.stack_params(base, vals))
-    pad = -batch % jax.device_count()          # shard evenly: pad with copies of the last member
-    padded = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad)]), batched)
-    subset = min(scipy_subset, batch)
+    batched = jax.tree.map(jnp.asarray, S.stack_params(base, parameter_sets(batch, seed, base)))
+    members = [S.member(batched, k) for k in range(min(scipy_subset, batch))]
 
     res: dict = {"batch": batch, "t_final_s": S.TRACK_T, "samples": N_SAMPLES, "rtol": RTOL,
                  "atol": ATOL, "model": "lagrange", "task": "PID tracking, 16 s out-and-back",
                  "devices": jax.device_count(), "machine": machine(), "scipy": scipy.__version__}
-
-    # RHS equality
     res["numpy_rhs_max_rel_diff"] = rhs_check(model, base)
     log(f"NumPy RHS vs JAX RHS: max relative difference {res['numpy_rhs_max_rel_diff']:.2e}")
 
-    # (a) ours
+    part, links = forward_batch(model, batched, batch, ts, log)
+    res.update(part)
+    if member_vmap:
+        res.update(member_vmap_batch(model, batched, batch, ts, log))
+    res.update(scipy_loops(members, links, ts, batch, res["diffrax_s"], log))
+    res.update(matched_accuracy(members, links, ts, log))
+
+    p0 = jax.tree.map(jnp.asarray, base)
+    adj = diffrax.RecursiveCheckpointAdjoint(checkpoints=grad_checkpoints)
+    part, (fwd, grd, grd_dfx), g = gradient_timing(model, p0, ts, adj)
+    res.update(part)
+    res.update(fd_check(model, p0, ts, fwd, g))
+    res["grad_checkpoints"] = grad_checkpoints
+    res.update(memory(model, p0, ts, adj, fwd, grd, grd_dfx))
+    log(f"gradient {res['grad_s']:.3f} s / forward {res['forward_s']:.3f} s = "
+        f"{res['grad_over_forward']:.2f}x (diffrax's adjoint {res['grad_diffrax_over_forward']:.2f}x); "
+        f"vs FD {res['grad_max_rel_err_vs_fd']:.1e}; peak {res['grad_peak_mem_mb']:.1f} MB")
+    return res
+
+
+def forward_batch(model, batched: Params, batch: int, ts, log) -> tuple[dict, np.ndarray]:
+    """(a) ours: the whole batch in one jit, compile excluded, best of 2; and its link positions."""
+    pad = -batch % jax.device_count()          # shard evenly: pad with copies of the last member
+    padded = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad)]), batched)
     f = batch_solver(model, ts)
+    res: dict = {}
     t0 = time.perf_counter()
     jax.block_until_ready(f(padded))
     res["diffrax_compile_s"] = time.perf_counter() - t0
     res["diffrax_s"], (links, ok, nsteps) = _time(f, padded, repeat=2)
-    links = np.asarray(links)[:batch]
     res["diffrax_ok"] = int(np.sum(np.asarray(ok)[:batch]))
     res["diffrax_steps"] = int(np.max(nsteps))
     log(f"diffrax jit batch of {batch}: {res['diffrax_s']:.2f} s ({res['diffrax_steps']} steps; "
         f"compile {res['diffrax_compile_s']:.1f} s)")
+    return res, np.asarray(links)[:batch]
 
-    # the sweep's path: vmap of robotau_jax.simulate per member (own step sizes, own failures)
-    if member_vmap:
-        one = S.tracking_member(model, ts)
-        fn = S.batched_function(one, S.make_mesh())
-        S.evaluate(one, batched, chunk_size=batch, compiled=fn)
-        t0 = time.perf_counter()
-        mv = S.evaluate(one, batched, chunk_size=batch, compiled=fn)
-        res["diffrax_member_vmap_s"] = time.perf_counter() - t0
-        res["diffrax_member_vmap_max_steps"] = int(np.max(mv["num_steps"]))
-        log(f"per-member vmap (robotau sweep's path): {res['diffrax_member_vmap_s']:.2f} s")
 
-    # (a) scipy loop over a subset, extrapolated linearly
-    members = [S.member(batched, k) for k in range(subset)]
+def member_vmap_batch(model, batched: Params, batch: int, ts, log) -> dict:
+    """The sweep's path: vmap of robotau_jax.simulate per member (own step sizes, own failures)."""
+    one = S.tracking_member(model, ts)
+    fn = S.batched_function(one, S.make_mesh())
+    S.evaluate(one, batched, chunk_size=batch, compiled=fn)
+    t0 = time.perf_counter()
+    mv = S.evaluate(one, batched, chunk_size=batch, compiled=fn)
+    res = {"diffrax_member_vmap_s": time.perf_counter() - t0,
+           "diffrax_member_vmap_max_steps": int(np.max(mv["num_steps"]))}
+    log(f"per-member vmap (robotau sweep's path): {res['diffrax_member_vmap_s']:.2f} s")
+    return res
+
+
+def scipy_loops(members: list, links: np.ndarray, ts, batch: int, diffrax_s: float, log) -> dict:
+    """(a) the scipy loop (LSODA, RK45) over ``members``, extrapolated linearly to ``batch``."""
+    subset = len(members)
+    res: dict = {}
     errs, nfev = {}, {}
     for method in ("LSODA", "RK45"):
         t0 = time.perf_counter()
@@ -368,39 +275,39 @@ def run(batch: int = 256, *, scipy_subset: int = 16, seed: int = 0, model=None,
     res["scipy_extrapolated"] = subset < batch
     res["scipy_mean_rhs_calls"] = nfev
     res["max_link_diff_vs_diffrax"] = errs
-    res["speedup_vs_lsoda"] = res["scipy_lsoda_s"] / res["diffrax_s"]
-    res["speedup_vs_rk45"] = res["scipy_rk45_s"] / res["diffrax_s"]
+    res["speedup_vs_lsoda"] = res["scipy_lsoda_s"] / diffrax_s
+    res["speedup_vs_rk45"] = res["scipy_rk45_s"] / diffrax_s
+    return res
 
-    # matched accuracy: error of each solver against a tight reference on 2 members
+
+def matched_accuracy(members: list, links: np.ndarray, ts, log) -> dict:
+    """Each solver's largest link error against DOP853 (rtol 1e-10, atol 1e-12) on 2 members."""
     acc = {"diffrax": 0.0, "LSODA": 0.0, "RK45": 0.0}
-    for k in range(min(2, subset)):
-        p = members[k]
-        P = numpy_params(p)
-        y0 = np.concatenate([np.asarray(_held(p)), np.zeros(3)])
-        ref = solve_ivp(numpy_rhs, (ts[0], ts[-1]), y0, method="DOP853", t_eval=ts, args=(P,),
-                        rtol=1e-10, atol=1e-12).y[list(LINK)].T
+    for k, p in enumerate(members[:2]):
+        ref = scipy_solve(p, ts, "DOP853", rtol=1e-10, atol=1e-12)[0]
         acc["diffrax"] = max(acc["diffrax"], float(np.max(np.abs(links[k] - ref))))
         for method in ("LSODA", "RK45"):
             acc[method] = max(acc[method], float(np.max(np.abs(scipy_solve(p, ts, method)[0] - ref))))
-    res["max_link_error_vs_reference"] = acc
     log(f"accuracy vs DOP853 rtol 1e-10: {acc}")
+    return {"max_link_error_vs_reference": acc}
 
-    # (b) gradient over forward, (c) memory
-    p0 = jax.tree.map(jnp.asarray, base)
+
+def gradient_timing(model, p0: Params, ts, adj):
+    """(b) the gradient over one forward run, both adjoints.
+
+    Returns the timings, the jitted ``(forward, gradient, diffrax's gradient)`` and the gradient at ``p0``.
+    """
     loss = tracking_loss_fn(model, ts)                   # simulate's defaults: DiscreteAdjoint
-    adj = diffrax.RecursiveCheckpointAdjoint(checkpoints=grad_checkpoints)
-    loss_dfx = tracking_loss_fn(model, ts, adjoint=adj)
     fwd = jax.jit(loss)
     grd = jax.jit(jax.grad(loss))
-    grd_dfx = jax.jit(jax.grad(loss_dfx))
+    grd_dfx = jax.jit(jax.grad(tracking_loss_fn(model, ts, adjoint=adj)))
     for fn in (fwd, grd, grd_dfx):
         jax.block_until_ready(fn(p0))
     # interleaved, best of 5 each: the machine's load drifts between repeats
-    best = {"forward_s": math.inf, "grad_s": math.inf, "grad_diffrax_s": math.inf}
+    res = {"forward_s": math.inf, "grad_s": math.inf, "grad_diffrax_s": math.inf}
     for _ in range(5):
         for key, fn in (("forward_s", fwd), ("grad_s", grd), ("grad_diffrax_s", grd_dfx)):
-            best[key] = min(best[key], _time(fn, p0)[0])
-    res.update(best)
+            res[key] = min(res[key], _time(fn, p0)[0])
     g, g_dfx = grd(p0), grd_dfx(p0)
     res["grad_over_forward"] = res["grad_s"] / res["forward_s"]
     res["grad_diffrax_over_forward"] = res["grad_diffrax_s"] / res["forward_s"]
@@ -408,37 +315,74 @@ def run(batch: int = 256, *, scipy_subset: int = 16, seed: int = 0, model=None,
     res["grad_max_rel_diff_vs_diffrax"] = max(
         abs(float(a) - float(b)) / abs(float(b)) for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_dfx))
         if float(b) != 0.0)
-    # the gradient is right: central differences of the adaptive forward run
+    return res, (fwd, grd, grd_dfx), g
+
+
+def fd_check(model, p0: Params, ts, fwd, g: Params) -> dict:
+    """The gradient against central differences of the adaptive forward run, and without the step cap."""
     fd = {}
     for name in FD_CHECKED:
         v = float(getattr(p0, name))
         d = FD_REL_STEP * v
         fd[name] = {"grad": float(getattr(g, name)),
                     "fd": float(fwd(p0.replace(**{name: v + d})) - fwd(p0.replace(**{name: v - d}))) / (2 * d)}
-    res["grad_vs_fd"] = fd
-    res["grad_max_rel_err_vs_fd"] = max(abs(x["grad"] - x["fd"]) / abs(x["fd"]) for x in fd.values())
-    # ... and was not without the step cap (robotau_jax.stability)
+    # ... which it does not match without the step cap (robotau_jax.stability)
     g_unc = jax.jit(jax.grad(tracking_loss_fn(model, ts, dtmax=jnp.inf)))(p0)
-    res["grad_without_step_cap_vs_fd"] = {n: float(getattr(g_unc, n)) for n in FD_CHECKED}
-    res["grad_checkpoints"] = grad_checkpoints
-    res["grad_peak_mem_mb"] = _mem_mb(grd.lower(p0).compile())
-    res["grad_diffrax_peak_mem_mb"] = _mem_mb(grd_dfx.lower(p0).compile())
-    res["forward_peak_mem_mb"] = _mem_mb(fwd.lower(p0).compile())
+    return {"grad_vs_fd": fd,
+            "grad_max_rel_err_vs_fd": max(abs(x["grad"] - x["fd"]) / abs(x["fd"]) for x in fd.values()),
+            "grad_without_step_cap_vs_fd": {n: float(getattr(g_unc, n)) for n in FD_CHECKED}}
+
+
+def memory(model, p0: Params, ts, adj, fwd, grd, grd_dfx) -> dict:
+    """(c) XLA's peak memory of the jitted gradients (16 s and 4 s runs) and of the forward run."""
     ts4 = ts[: (N_SAMPLES - 1) // 4 + 1]
-    res["grad_peak_mem_mb_4s"] = _mem_mb(jax.jit(jax.grad(tracking_loss_fn(model, ts4))).lower(p0).compile())
-    res["grad_diffrax_peak_mem_mb_4s"] = _mem_mb(
-        jax.jit(jax.grad(tracking_loss_fn(model, ts4, adjoint=adj))).lower(p0).compile())
-    res["memory_method"] = "XLA compiled.memory_analysis(): argument + output + temp buffers"
-    log(f"gradient {res['grad_s']:.3f} s / forward {res['forward_s']:.3f} s = "
-        f"{res['grad_over_forward']:.2f}x (diffrax's adjoint {res['grad_diffrax_over_forward']:.2f}x); "
-        f"vs FD {res['grad_max_rel_err_vs_fd']:.1e}; peak {res['grad_peak_mem_mb']:.1f} MB")
-    return res
+    return {
+        "grad_peak_mem_mb": _mem_mb(grd.lower(p0).compile()),
+        "grad_diffrax_peak_mem_mb": _mem_mb(grd_dfx.lower(p0).compile()),
+        "forward_peak_mem_mb": _mem_mb(fwd.lower(p0).compile()),
+        "grad_peak_mem_mb_4s": _mem_mb(jax.jit(jax.grad(tracking_loss_fn(model, ts4))).lower(p0).compile()),
+        "grad_diffrax_peak_mem_mb_4s": _mem_mb(
+            jax.jit(jax.grad(tracking_loss_fn(model, ts4, adjoint=adj))).lower(p0).compile()),
+        "memory_method": "XLA compiled.memory_analysis(): argument + output + temp buffers",
+    }
 
 
+# --- the report ------------------------------------------------------------------------------
 def write_markdown(res: dict, path) -> None:
     """``docs/benchmarks.md``: the table, the task, the machine, and what limits what."""
     from robotau_jax._io import atomic_write_text
 
+    text = (_md_header(res) + _md_task(res) + _md_forward(res) + _md_gradient(res)
+            + _md_limits(res) + _md_notes(res))
+    atomic_write_text(path, text)
+
+
+def _md_header(res: dict) -> str:
+    flags = " --member-vmap" if "diffrax_member_vmap_s" in res else ""
+    return f"""# Benchmarks
+
+Written by `python benchmarks/bench.py --batch {res["batch"]}{flags}`; every number below comes from that one run.
+
+Machine: {res['machine']}.
+Timings on a shared machine are noisy; compare the ratios, which come from one run.
+"""
+
+
+def _md_task(res: dict) -> str:
+    return f"""
+## Task
+
+The full `lagrange` model (18 states) under the PID of `identification/sweep.py` (gains
+kp = {S.PID_KP}, ki = {S.PID_KI}, kd = {S.PID_KD}, gravity feedforward on z) tracking the
+out-and-back reference q(t) = q0 + Δ·(1 − cos(2πt/16))/2, q0 = (π/2 rad, 0.5 m, 0.5 m),
+Δ = (0.3 rad, 0.05 m, 0.05 m), for {res['t_final_s']:g} s from static equilibrium under gravity,
+saved at {res['samples']} samples. The {res['batch']} parameter sets are log-uniform draws in
+[×0.5, ×2] of nominal of all 18 belt stiffnesses and dampings (KT1j, KT2j, cmj, c1j, c2j, c3j).
+All solvers use rtol = {res['rtol']:g}, atol = {res['atol']:g}.
+"""
+
+
+def _md_forward_table(res: dict) -> str:
     ext = " (extrapolated from {} members)".format(res["scipy_members_timed"]) \
         if res["scipy_extrapolated"] else ""
     acc = res["max_link_error_vs_reference"]
@@ -459,30 +403,17 @@ def write_markdown(res: dict, path) -> None:
     table = ["| forward batch of {} | time [s] | relative | max link error vs reference |".format(
         res["batch"]), "|---|---:|---:|---:|"]
     table += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
-    g = res
-    text = f"""# Benchmarks
+    return "\n".join(table)
 
-Written by `robotau bench --batch {res["batch"]}{" --member-vmap" if "diffrax_member_vmap_s" in res else ""}`; every number below comes from that one run.
 
-Machine: {res['machine']}.
-Timings on a shared machine are noisy; compare the ratios, which come from one run.
-
-## Task
-
-The full `lagrange` model (18 states) under the PID of `identification/sweep.py` (gains
-kp = {S.PID_KP}, ki = {S.PID_KI}, kd = {S.PID_KD}, gravity feedforward on z) tracking the
-out-and-back reference q(t) = q0 + Δ·(1 − cos(2πt/16))/2, q0 = (π/2 rad, 0.5 m, 0.5 m),
-Δ = (0.3 rad, 0.05 m, 0.05 m), for {res['t_final_s']:g} s from static equilibrium under gravity,
-saved at {res['samples']} samples. The {res['batch']} parameter sets are log-uniform draws in
-[×0.5, ×2] of nominal of all 18 belt stiffnesses and dampings (KT1j, KT2j, cmj, c1j, c2j, c3j).
-All solvers use rtol = {res['rtol']:g}, atol = {res['atol']:g}.
-
+def _md_forward(res: dict) -> str:
+    return f"""
 ## (a) Forward simulations
 
-{chr(10).join(table)}
+{_md_forward_table(res)}
 
 * The scipy baseline is a plain hand-written NumPy right-hand side of the same equations
-  (`identification/bench.py: numpy_rhs`), equal to the JAX closed loop to
+  (`benchmarks/numpy_model.py: numpy_rhs`), equal to the JAX closed loop to
   {res['numpy_rhs_max_rel_diff']:.1e} (largest relative difference at random states); mean RHS
   calls per member: {res['scipy_mean_rhs_calls']}.
 * Same trajectories: the largest link-position difference from the diffrax batch over the timed
@@ -500,7 +431,13 @@ All solvers use rtol = {res['rtol']:g}, atol = {res['atol']:g}.
   batches the predicate and transposes the batch-major Runge–Kutta stage buffer (B, 7, 21) on
   every stage (profile: `copy_bitcast_fusion` dominates), so it costs ~O(B) per step in layout
   work that the single-system batch avoids.
+"""
 
+
+def _md_gradient(g: dict) -> str:
+    fd_rows = "\n".join(f"| {n} | {v['grad']:.6e} | {v['fd']:.6e} | {g['grad_without_step_cap_vs_fd'][n]:.3e} |"
+                        for n, v in g['grad_vs_fd'].items())
+    return f"""
 ## (b) Gradient, (c) memory
 
 | quantity | ours (`robotau_jax.adjoint`, simulate's default) | diffrax `RecursiveCheckpointAdjoint` |
@@ -519,39 +456,104 @@ forward run, largest relative error {g['grad_max_rel_err_vs_fd']:.1e}:
 
 | parameter | gradient | central difference | without the step cap |
 |---|---:|---:|---:|
-{chr(10).join(f"| {n} | {v['grad']:.6e} | {v['fd']:.6e} | {g['grad_without_step_cap_vs_fd'][n]:.3e} |" for n, v in g['grad_vs_fd'].items())}
+{fd_rows}
 
 The last column is the same gradient with the step cap removed (`dtmax=inf`): the adaptive
 controller then steps outside Tsit5's stability region of the ~1e3 rad/s belt modes now and
 then, which the solution survives (the modes carry nothing) but its derivative, taken on the
-fixed step sequence, does not (`robotau_jax/stability.py`). Earlier versions of this benchmark
-timed that gradient.
+fixed step sequence, does not (`robotau_jax/stability.py`).
 
 Loss: mean squared link tracking error over the 16 s run, nominal parameters. Memory:
-{g['memory_method']}. Both are fixed at compile time by `max_steps` ({50_000}): ours stores one
+{g['memory_method']}. Both are fixed at compile time by `max_steps` ({MAX_STEPS}): ours stores one
 21-state per step (`max_steps × 21` doubles), diffrax's O(√max_steps) checkpoints
 (`checkpoints={g['grad_checkpoints']}`: its default); neither grows with the run length (4 s vs 16 s).
 """
-    floors = []
-    met = res["speedup_vs_lsoda"] >= 50.0
-    floors.append(
-        f"* Forward batch: {res['speedup_vs_lsoda']:.0f}x the LSODA loop (floor 50x: "
-        f"{'met' if met else 'not met'}). The explicit solver is stability-bound (error ~1e-14 at "
-        "rtol 1e-6: the ~1e3 rad/s belt modes set the step, so looser tolerances do not help); "
+
+
+def _md_limits(res: dict) -> str:
+    limits = [
+        f"* Forward batch: {res['speedup_vs_lsoda']:.0f}x the LSODA loop. The explicit solver is "
+        "stability-bound (error ~1e-14 at rtol 1e-6: the ~1e3 rad/s belt modes set the step, so looser tolerances do not help); "
         "a step costs a few times its six batched RHS evaluations (diffrax's stage loop and "
         "buffers). The ratio depends on the machine and its load: compare it only within a run. "
         "Sharding over 2 host devices (XLA_FLAGS=--xla_force_host_platform_device_count=2) "
-        "uses the second core.")
-    floors.append(
-        f"* Gradient: {g['grad_over_forward']:.2f}x one forward run (floor 5x: "
-        f"{'met' if g['grad_over_forward'] <= 5 else 'not met'}), against "
-        f"{g['grad_diffrax_over_forward']:.2f}x with diffrax's adjoint. What the hand-written "
+        "uses the second core.",
+        f"* Gradient: {res['grad_over_forward']:.2f}x one forward run, against "
+        f"{res['grad_diffrax_over_forward']:.2f}x with diffrax's adjoint. What the hand-written "
         "adjoint saves: JAX's reverse of diffrax's whole step (stage buffer, error estimate, "
         "controller, dense output) and six per-stage cotangents of the 75 parameter leaves; what "
         "it costs: the six stages recomputed and their state VJPs, and one vmapped parameter VJP "
-        "per 128 steps (`python benchmarks/gradient_profile.py`, docs/gradient_profile.md).")
-    text += "\n## What limits what\n\n" + "\n".join(floors) + "\n"
+        "per 128 steps (`python benchmarks/gradient_profile.py`, docs/gradient_profile.md).",
+    ]
+    return "\n## What limits what\n\n" + "\n".join(limits) + "\n"
+
+
+def _md_notes(res: dict) -> str:
     extra = res.get("notes")
-    if extra:
-        text += "\n## Notes\n\n" + "\n".join(f"* {n}" for n in extra) + "\n"
-    atomic_write_text(path, text)
+    if not extra:
+        return ""
+    return "\n## Notes\n\n" + "\n".join(f"* {n}" for n in extra) + "\n"
+
+
+# --- the command line ------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="benchmarks/bench.py",
+        description="Times (a) a batch of forward simulations of the lagrange model (16 s PID "
+                    "tracking) against solve_ivp LSODA/RK45 looping over the same parameter sets "
+                    "with a hand-written NumPy right-hand side, (b) the reverse-mode gradient over "
+                    "one forward run, (c) its peak memory; writes docs/benchmarks.md.")
+    ap.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    ap.add_argument("--batch", type=int, default=256, help="parameter sets (default 256)")
+    ap.add_argument("--scipy-subset", type=int, default=16,
+                    help="members timed with scipy, extrapolated to --batch (default 16)")
+    ap.add_argument("--member-vmap", action="store_true",
+                    help="also time the sweep's per-member vmap (robotau sweep's path)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--doc", default="docs/benchmarks.md", help="markdown report to write ('' = none)")
+    return ap
+
+
+def _bench(args) -> int:
+    from identification.cli import emit
+
+    if args.batch < 1:
+        raise ValueError("--batch must be at least 1")
+    if args.scipy_subset < 1:
+        raise ValueError("--scipy-subset must be at least 1")
+
+    def log(s):
+        print(f"{PROG}: {s}", file=sys.stderr, flush=True)
+
+    res = run(args.batch, scipy_subset=args.scipy_subset, seed=args.seed, log=log,
+              member_vmap=args.member_vmap)
+    if args.doc:
+        write_markdown(res, Path(args.doc))
+        res["doc"] = args.doc
+    text = "\n".join([
+        f"batch {res['batch']}: diffrax {res['diffrax_s']:.2f} s, scipy LSODA {res['scipy_lsoda_s']:.1f} s, "
+        f"RK45 {res['scipy_rk45_s']:.1f} s -> {res['speedup_vs_lsoda']:.0f}x vs LSODA",
+        f"gradient / forward: {res['grad_over_forward']:.2f}x, peak memory {res['grad_peak_mem_mb']:.1f} MB",
+    ])
+    emit(args, res, text)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The benchmark's command line; errors are one line (with ``--json``, ``{"error": …}``)."""
+    args = build_parser().parse_args(argv)
+    try:
+        return _bench(args)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        msg = str(e) or e.__class__.__name__
+        if args.json:
+            print(json.dumps({"error": msg}))
+        print(f"{PROG}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,57 @@
+"""The main job on the shipped data: identify the synthetic recording in ``data/`` and compare
+the result with the truth it was made from."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from robotau_jax.params import load_params
+
+from .identify import identify
+from .parametrization import BASE_GROUPS_UNKNOWN
+
+DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+SHIPPED = DATA_DIR / "robotau_synthetic_01.csv"
+SHIPPED_TRUTH = DATA_DIR / "robotau_synthetic_01_true_params.json"
+
+
+def identify_shipped(out_dir, *, quick: bool = True) -> dict:
+    """Identify the shipped synthetic recording; write ``identify_result.json`` and
+    ``identify.png`` into ``out_dir``; return a summary with estimate/truth per identifiable group.
+
+    ``quick=True``: one start from a guess off by up to a factor 2 in every base parameter
+    (truth × exp(U(−ln 2, ln 2)), numpy seed 0: the same draw every time), at most 40
+    iterations: about 4 minutes on 2 cores. ``quick=False``: from the thesis's own guesses
+    (damping 100–450× too high), 4 starts, up to 150 iterations: much longer.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    res_path = out_dir / "identify_result.json"
+    fig_path = out_dir / "identify.png"
+    truth_p = load_params(SHIPPED_TRUTH)
+    if quick:
+        rng = np.random.default_rng(0)
+        f = np.exp(rng.uniform(-math.log(2.0), math.log(2.0), len(BASE_GROUPS_UNKNOWN)))
+        init = truth_p.replace(**{n: getattr(truth_p, n) * fk for g, fk in zip(BASE_GROUPS_UNKNOWN, f)
+                                  for n in g})
+        res = identify(SHIPPED, estimate="unknown", init=init, out=res_path, plot=fig_path,
+                       n_starts=1, max_iter=40, progress=True)
+    else:
+        res = identify(SHIPPED, estimate="unknown", out=res_path, plot=fig_path, n_starts=4,
+                       max_iter=150, progress=True)
+    ratio = {}
+    for name in res["identifiable"]:
+        g = res["groups"][name]
+        true = sum(float(getattr(truth_p, n)) for n in g["members"])
+        ratio[name] = g["value"] / true
+    return {"result": str(res_path), "plot": str(fig_path), "quick": quick,
+            "identifiable": res["identifiable"],
+            "unidentifiable": [u["names"] for u in res["unidentifiable"]],
+            "estimate_over_truth": ratio,
+            "rel_std_pct": {n: res["groups"][n]["rel_std_pct"] for n in res["identifiable"]},
+            "fit_rel_err_pct": res["fit"]["rel_err_pct"], "sigma_hat": res["fit"]["sigma_hat"],
+            "converged": res["converged"], "iterations": res["iterations"],
+            "wall_time_s": res["wall_time_s"]}

@@ -1,0 +1,208 @@
+"""Every file the toolkit reads or writes: CSV tables, strict JSON, figures, checkpoints.
+
+One rule for all of them: a result is written atomically (a reader sees the old file or the
+whole new one), as strict JSON (no NaN or Infinity tokens) or not at all, and never over an
+input or over another output of the same command (:func:`check_outputs`). Every error names
+the file (and the column and row where there is one).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from robotau_jax._io import atomic_write_text
+
+PathLike = str | os.PathLike
+
+
+class DataError(ValueError):
+    """Bad input data; the message names the file and what is wrong."""
+
+
+def read_table(path: str | os.PathLike, required: Sequence[str] = ("t",),
+               optional: Sequence[str] = (), *, allow_other: bool = True) -> dict[str, np.ndarray]:
+    """Read a CSV into ``{column: float array}``; check required columns, NaN and time.
+
+    Columns not in ``required``/``optional`` are an error when ``allow_other`` is false
+    (catches misspelt names, e.g. ``u_z`` for ``u_v``), listing the accepted ones.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file not found")
+    text = path.read_text()
+    rows = list(csv.reader(io.StringIO(text)))
+    rows = [r for r in rows if r and not r[0].lstrip().startswith("#")]
+    if not rows:
+        raise DataError(f"{path}: empty file (expected a header row)")
+    header = [h.strip() for h in rows[0]]
+    if len(set(header)) != len(header):
+        dup = sorted({h for h in header if header.count(h) > 1})
+        raise DataError(f"{path}: duplicate column(s) {dup}")
+    missing = [c for c in required if c not in header]
+    if missing:
+        hint = ""
+        if not allow_other:
+            extra = [c for c in header if c not in required and c not in optional]
+            if extra:
+                hint = f" (unknown column(s) {extra}: misnamed?)"
+        raise DataError(f"{path}: missing column(s) {missing}{hint}; found {header}")
+    if not allow_other:
+        extra = [c for c in header if c not in required and c not in optional]
+        if extra:
+            raise DataError(f"{path}: unknown column(s) {extra}; accepted: "
+                            f"{list(required) + list(optional)}")
+    body = rows[1:]
+    if not body:
+        raise DataError(f"{path}: no data rows")
+    data = np.empty((len(body), len(header)))
+    for k, r in enumerate(body):
+        if len(r) != len(header):
+            raise DataError(f"{path}: row {k + 2} has {len(r)} fields, header has {len(header)}")
+        for c, v in enumerate(r):
+            try:
+                data[k, c] = float(v)
+            except ValueError:
+                raise DataError(f"{path}: row {k + 2}, column {header[c]!r}: not a number ({v!r})") from None
+    out = {h: data[:, c] for c, h in enumerate(header)}
+    for h, col in out.items():
+        bad = np.flatnonzero(~np.isfinite(col))
+        if bad.size:
+            raise DataError(f"{path}: column {h!r} has NaN/inf at row {bad[0] + 2} "
+                            f"({bad.size} value(s) in all)")
+    if "t" in out:
+        dt = np.diff(out["t"])
+        bad = np.flatnonzero(dt <= 0)
+        if bad.size:
+            raise DataError(f"{path}: time column 't' is not strictly increasing at row {bad[0] + 3} "
+                            f"(t = {out['t'][bad[0]]:.6g} then {out['t'][bad[0] + 1]:.6g})")
+    return out
+
+
+def write_table(path: PathLike, columns: dict[str, np.ndarray], *,
+                protect: Sequence[PathLike | None] = ()) -> None:
+    """Write ``{name: 1-D array}`` as CSV atomically; never over a ``protect`` path."""
+    check_outputs([path], protect)
+    names = list(columns)
+    arr = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
+    buf = io.StringIO()
+    buf.write(",".join(names) + "\n")
+    np.savetxt(buf, arr, delimiter=",", fmt="%.10g")
+    atomic_write_text(path, buf.getvalue())
+
+
+def check_outputs(outputs: Sequence[PathLike | None], inputs: Sequence[PathLike | None] = ()) -> None:
+    """The one overwrite guard: every output path differs from every other output and from
+    every input (after resolving symbolic links), and is not a directory."""
+    outs = [Path(o) for o in outputs if o is not None and str(o) != ""]
+    resolved = [o.resolve() for o in outs]
+    for k, (o, ro) in enumerate(zip(outs, resolved)):
+        if ro in resolved[:k]:
+            raise DataError(f"{o}: given as two different outputs of one command; output files must differ")
+        if ro.is_dir():
+            raise DataError(f"{o}: is a directory; give a file name")
+    ins = [Path(q).resolve() for q in inputs if q is not None and str(q) != "" and Path(q).exists()]
+    for o, ro in zip(outs, resolved):
+        if ro in ins:
+            raise DataError(f"{o}: refusing to overwrite an input file")
+
+
+def finite_or_none(o):
+    """inf/NaN are not JSON: report them as null (e.g. a response that never settles)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: finite_or_none(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [finite_or_none(v) for v in o]
+    if hasattr(o, "tolist") and not isinstance(o, (str, bytes)):
+        return finite_or_none(o.tolist())
+    return o
+
+
+def _jsonable(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def json_text(obj, *, indent: int | None = 2) -> str:
+    """Strict JSON of ``obj`` (NumPy values converted, inf/NaN as null)."""
+    return json.dumps(finite_or_none(obj), indent=indent, default=_jsonable, allow_nan=False)
+
+
+def write_json(path: PathLike, obj) -> None:
+    """``obj`` as strict JSON, atomically."""
+    atomic_write_text(path, json_text(obj) + "\n")
+
+
+def save_checkpoint(path: Path, **arrays) -> None:
+    """NumPy arrays in one ``.npz``, atomically (a run interrupted while saving keeps the last)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_checkpoint(path: Path) -> dict:
+    with np.load(path, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+CSV_COLUMNS = ("t",) + tuple(
+    f"{d}{n}" for d in ("", "d", "dd") for n in ("x", "y", "z", "theta", "r", "z_joint")
+)
+
+
+def write_trajectory_csv(samples, path) -> None:
+    """A sampled :mod:`robotau_jax.trajectory`: ``t, x, y, z, theta, r, z_joint, dx, …,
+    dz_joint, ddx, …, ddz_joint`` (SI), atomically."""
+    s = samples
+    cols = [s.t[:, None]]
+    for cart, joint in ((s.p, s.q), (s.pd, s.qd), (s.pdd, s.qdd)):
+        cols += [cart, joint]
+    table = np.concatenate([np.asarray(c) for c in cols], axis=1) + 0.0  # + 0.0: no "-0" cells
+    buf = io.StringIO()
+    np.savetxt(buf, table, delimiter=",", header=",".join(CSV_COLUMNS), comments="", fmt="%.12g")
+    atomic_write_text(path, buf.getvalue())
+
+
+def atomic_savefig(fig, path: str | os.PathLike, **kw) -> None:
+    """Save a matplotlib figure atomically (same directory, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, **{"dpi": 120, "bbox_inches": "tight", **kw})
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt

@@ -1,0 +1,214 @@
+r"""The multi-start least-squares loop shared by every output-error fit.
+
+A *problem* is anything with ``P`` (parameters), ``m`` (data residuals), ``residual(z, *,
+forward, scale)`` (noise-scaled residuals; ``forward=True`` for forward-mode Jacobians) and
+``primal_residual(z)``, plus a ``_compiled`` dict where the compiled solver functions are cached.
+
+Solver: optimistix Levenberg–Marquardt on the residuals and a weak prior (forward-mode
+Jacobian through diffrax with ``ForwardMode``), vmapped over several starts; optax (Adam on
+½‖r‖², reverse mode) as an option for large batches. The loop owns the stop rule
+(:func:`converged`), the progress bar and the checkpoints.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from .io import load_checkpoint, save_checkpoint
+from .progress import progress_bar
+
+BIG_RESIDUAL = 1e3           # residual of a failed solve, after scaling (LM rejects the step)
+DEFAULT_MAX_ITER = 150       # starts off by ×3 converged in 30–105 iterations (docs/identification.md)
+PRIOR_SIGMA = 1.0            # weak log-normal prior on every group, centred at its initial guess
+STALL_ITERS = 6              # convergence: cost change over this many iterations ...
+FTOL = 0.5                   # ... below FTOL·σ̂²
+XTOL = 1e-6                  # largest log-parameter change over STALL_ITERS iterations that counts as stopped
+OPTAX_MIN_ITER = 50
+
+
+def _leaves(tree) -> list[np.ndarray]:
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(eqx.filter(tree, eqx.is_array))]
+
+
+def _restore(fresh, leaves: list[np.ndarray]):
+    dyn, static = eqx.partition(fresh, eqx.is_array)
+    old = jax.tree_util.tree_leaves(dyn)
+    if len(old) != len(leaves) or any(o.shape != l.shape for o, l in zip(old, leaves)):
+        raise ValueError("checkpoint does not match this solver state")
+    dyn = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(dyn),
+                                       [jnp.asarray(l, dtype=o.dtype) for o, l in zip(old, leaves)])
+    return eqx.combine(dyn, static)
+
+
+def _solver_functions(problem, optimizer: str, rtol: float, atol: float, lr: float,
+                      w_prior: float):
+    """Vmapped, jitted ``init(Z, (C, scale))`` and ``step(Z, state, (C, scale))``, cached on the
+    problem so that successive runs on the same recording compile once."""
+    key = (optimizer, rtol, atol, lr, w_prior)
+    if key in problem._compiled:
+        return problem._compiled[key]
+    P = problem.P
+    f_struct = jax.ShapeDtypeStruct((problem.m + P,), jnp.float64)
+    tags = frozenset()
+    if optimizer == "lm":
+        solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+
+        def fn(z, args):
+            c, scale = args
+            r = problem.residual(z, forward=True, scale=scale)
+            return jnp.concatenate([r, w_prior * scale * (z - c)]), None
+
+        def init1(z, args):
+            return solver.init(fn, z, args, {}, f_struct, None, tags)
+
+        def step1(z, s, args):
+            z2, s2, _ = solver.step(fn, z, args, {}, s, tags)
+            # "done" here: this step was accepted (see the stall test in _run); also the size
+            # of the step LM will try next and how many it has rejected in a row
+            accepted = s2.num_steps_since_acceptance == 0
+            proposal = jnp.max(jnp.abs(s2.y_eval - z2))
+            return (z2, s2, accepted, 0.5 * jnp.sum(s2.f_info.residual[:problem.m] ** 2),
+                    proposal, s2.num_steps_since_acceptance)
+    elif optimizer == "optax":
+        import optax
+
+        opt = optax.adam(lr)
+
+        def obj(z, args):
+            c, scale = args
+            r = problem.residual(z, forward=False, scale=scale)
+            return 0.5 * jnp.sum(r ** 2) + 0.5 * jnp.sum((w_prior * scale * (z - c)) ** 2)
+
+        def init1(z, args):
+            return (opt.init(z), obj(z, args), jnp.asarray(jnp.inf))
+
+        def step1(z, s, args):
+            ost, _, prev = s
+            val, g = jax.value_and_grad(obj)(z, args)
+            upd, ost = opt.update(g, ost, z)
+            z2 = optax.apply_updates(z, upd)
+            return z2, (ost, val, val), jnp.asarray(True), val, jnp.asarray(jnp.inf), jnp.asarray(0)
+    else:
+        raise ValueError(f"unknown optimizer {optimizer!r}; use 'lm' or 'optax'")
+    out = (eqx.filter_jit(eqx.filter_vmap(init1)), eqx.filter_jit(eqx.filter_vmap(step1)))
+    problem._compiled[key] = out
+    return out
+
+
+def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, optimizer: str):
+    """The stop rule, per start.
+
+    Converged: the cost has stopped moving statistically, i.e. over the last
+    STALL_ITERS iterations it fell by less than FTOL·σ̂² (σ̂² = 2·cost/m): the
+    parameters moved by a small fraction of a standard deviation, and the last LM
+    step was accepted. (A run of rejected LM steps, where y does not move, is not
+    convergence: the trust region is shrinking to a step that will be accepted.
+    optimistix's own Cauchy test fires there too, far from the optimum, so it is
+    not used.)
+    (on the best cost so far: Adam's cost is not monotone; Adam also needs
+    OPTAX_MIN_ITER iterations before a stall means anything)
+    """
+    min_it = STALL_ITERS if optimizer == "lm" else max(STALL_ITERS, OPTAX_MIN_ITER)
+    if len(hist_loss) <= min_it:
+        return np.zeros_like(accepted)
+    best_now = np.min(np.asarray(hist_loss), axis=0)
+    best_before = np.min(np.asarray(hist_loss[:-STALL_ITERS]), axis=0)
+    stalled = (best_before - best_now) <= FTOL * 2.0 * best_now / m
+    # On (nearly) noiseless data σ̂² itself shrinks every iteration, so also stop
+    # once the log-parameters have stopped moving.
+    recent = np.asarray(hist_z[-STALL_ITERS:])
+    moved = np.max(np.abs(recent - np.asarray(Z)[None]), axis=(0, 2))
+    # (moved > 0: some step in the window was accepted, so this is not a run of
+    # rejections far from the optimum)
+    # At the limit set by the simulation's own error (noiseless data) LM can also
+    # reject every step: once it has rejected STALL_ITERS in a row and the step it
+    # would try next is below XTOL, no step the simulation resolves lowers the cost.
+    at_limit = (np.asarray(rejections) >= STALL_ITERS) & (np.asarray(proposal) <= XTOL)
+    done = (stalled & accepted) | ((moved <= XTOL) & (moved > 0)) | at_limit
+    return done
+
+
+def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
+         atol: float, lr: float, checkpoint: Path | None, resume: bool, progress: bool,
+         callback: Callable | None, fingerprint: str, prior_center: np.ndarray | None = None,
+         prior_sigma: float | None = None) -> dict:
+    """Run every start in lockstep (vmapped) until each has converged or ``max_iter``; the
+    prior on start i is centred at ``prior_center[i]``. With ``checkpoint``, the complete solver
+    state of every start is saved after every iteration; ``resume`` continues from it exactly
+    (``fingerprint`` must match the run that wrote it)."""
+    n, P = Z0.shape
+    prior_sigma = PRIOR_SIGMA if prior_sigma is None else prior_sigma
+    C = jnp.zeros((n, P)) if prior_center is None else jnp.asarray(prior_center)
+    w_prior = 0.0 if not prior_sigma else 1.0 / prior_sigma
+
+    # LM's damping starts at 1 (optimistix): scale each start's residuals so that ‖r(z₀)‖ = 1;
+    # a unit step in log space is then of the order of the first Gauss–Newton step.
+    r0 = [np.asarray(problem.primal_residual(z)) for z in Z0]
+    scale = jnp.asarray([1.0 / max(float(np.linalg.norm(r)), 1e-300) for r in r0])
+    init_v, step_v = _solver_functions(problem, optimizer, rtol, atol, lr, w_prior)
+
+    Z = jnp.asarray(Z0)
+    it0 = 0
+    hist_loss: list[np.ndarray] = []
+    hist_z: list[np.ndarray] = []
+    done_at = np.full(n, -1)
+    elapsed0 = 0.0
+    resumed = False
+    t0 = time.perf_counter()
+    if resume and checkpoint is not None and checkpoint.is_file():
+        ck = load_checkpoint(checkpoint)
+        if str(ck["fingerprint"]) != fingerprint:
+            raise ValueError(f"{checkpoint}: checkpoint belongs to a different run (recording, "
+                             "parameters, options or starts differ); delete it or drop --resume")
+        Z = jnp.asarray(ck["Z"])
+        fresh = init_v(Z, (C, scale))
+        state = _restore(fresh, [ck[f"s{k}"] for k in range(int(ck["n_state"]))])
+        it0 = int(ck["iteration"])
+        hist_loss = list(ck["hist_loss"])
+        hist_z = list(ck["hist_z"])
+        done_at = ck["done_at"].copy()
+        elapsed0 = float(ck["elapsed"])
+        resumed = True
+    else:
+        state = init_v(Z, (C, scale))
+        hist_loss = [np.array([0.5 * float(r @ r) for r in r0])]
+        hist_z = [np.asarray(Z)]
+    bar = progress_bar(max_iter, "identify", enabled=progress)
+    bar.update(it0)
+    it = it0
+    try:
+        while it < max_iter and not np.all(done_at >= 0):
+            Zn, state, done, loss, proposal, rejections = step_v(Z, state, (C, scale))
+            Z = Zn
+            it += 1
+            accepted = np.asarray(done)
+            hist_loss.append(np.asarray(loss) / np.asarray(scale) ** 2)
+            done = converged(hist_loss, hist_z, np.asarray(Z), accepted, np.asarray(proposal),
+                             np.asarray(rejections), problem.m, optimizer)
+            done_at = np.where((done_at < 0) & done, it, done_at)
+            hist_z.append(np.asarray(Z))
+            if checkpoint is not None:
+                leaves = _leaves(state)
+                save_checkpoint(
+                    checkpoint, Z=np.asarray(Z), n_state=len(leaves), iteration=it,
+                    hist_loss=np.asarray(hist_loss), hist_z=np.asarray(hist_z), done_at=done_at,
+                    elapsed=elapsed0 + time.perf_counter() - t0, fingerprint=fingerprint,
+                    **{f"s{k}": leaf for k, leaf in enumerate(leaves)})
+            bar.update(1)
+            bar.set_postfix_str(f"loss {float(np.nanmin(hist_loss[-1])):.6e}  converged "
+                                f"{int(np.sum(done_at >= 0))}/{n}")
+            if callback is not None:
+                callback(it, np.asarray(Z), hist_loss[-1])
+    finally:
+        bar.close()
+    return {"Z": np.asarray(Z), "loss": hist_loss[-1], "hist_loss": np.asarray(hist_loss),
+            "hist_z": np.asarray(hist_z), "done_at": done_at, "iterations": it,
+            "elapsed": elapsed0 + time.perf_counter() - t0, "resumed": resumed, "resumed_at": it0}
