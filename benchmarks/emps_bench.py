@@ -29,7 +29,9 @@ jax.config.update("jax_enable_x64", True)
 import robotau_jax  # noqa: E402,F401
 from identification import emps as E  # noqa: E402
 from robotau_jax._io import atomic_write_text  # noqa: E402
-from robotau_jax.emps_axis import Axis, to_free  # noqa: E402
+from identification.parametrization import to_free  # noqa: E402
+from identification.progress import show_log_messages  # noqa: E402
+from robotau_jax.emps_axis import FRACTION, SIGNED, Axis  # noqa: E402
 
 KEYS = ("position", "velocity", "acceleration", "force")
 
@@ -40,7 +42,7 @@ def scipy_race(est):
     start = {k: v["value"] for k, v in idim["parameters"].items()}
     axis = Axis("asym")
     names = tuple(n for n in axis.names if n != "offset")
-    z0 = np.asarray(to_free(names, start))
+    z0 = np.asarray(to_free(names, start, signed=SIGNED, fraction=FRACTION))
     # cold: a fresh problem, so that our time includes compiling residuals and Jacobian
     t0 = time.perf_counter()
     prob = E.OutputError(est, axis, names, {"offset": 0.0})
@@ -66,6 +68,7 @@ def main(argv=None):
     ap.add_argument("--data-dir", default=str(E.default_data_dir()))
     ap.add_argument("--out", default=str(ROOT / "docs" / "emps.md"))
     a = ap.parse_args(argv)
+    show_log_messages()
     d = Path(a.data_dir)
     est = E.load_emps(d / "DATA_EMPS.mat")
     val = E.load_emps(d / "DATA_EMPS_PULSES.mat", require_pulses=True)

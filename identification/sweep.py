@@ -259,7 +259,7 @@ def _mark(metrics: dict, traj) -> dict:
 
 
 # --- scenarios: member functions for the CLI, the tests and the benchmark -------------------
-# The tracking task of the sweep's ``--controller pid-track`` and of ``robotau bench``.
+# The tracking task of the sweep's ``--controller pid-track`` and of ``python benchmarks/bench.py``.
 TRACK_Q0 = OPERATING_POINT              # θ [rad], r [m], z [m]: mid-workspace
 TRACK_DQ = (0.3, 0.05, 0.05)              # out-and-back amplitude
 TRACK_T = 16.0                            # [s], the thesis's trajectory time (Apêndice E)

@@ -13,7 +13,7 @@ once they grow. The *derivative* of the solution does: differentiating the solve
 (reverse or forward mode) holds the step sequence fixed, and every step with
 ``|R(hλ)| > 1`` multiplies the sensitivity of that mode. Over the bench's 16 s run this
 made the reverse-mode gradient 1e74–1e83 against central differences of 1e-13–1e-6
-(``robotau bench``, docs/benchmarks.md; ``tests/test_adjoint.py`` checks a 6 s run).
+(``python benchmarks/bench.py``, docs/benchmarks.md; ``tests/test_adjoint.py`` checks a 6 s run).
 
 The remedy is a cap on the step: ``h ≤ safety · h_stable`` with h_stable the largest h with
 ``|R(hλ)| ≤ 1`` for every decaying eigenvalue λ of the vector field's Jacobian at the start

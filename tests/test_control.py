@@ -150,7 +150,8 @@ def test_few_adam_steps_reduce_loss(short_problem):
 def test_full_state_lqi_stable_and_tracks_step(short_problem):
     from identification import evaluation as E
     from identification import tune as T
-    from robotau_jax.controllers import FullStateFeedback, drive_linearization, lqr_drive_gains
+    from robotau_jax.controllers import FullStateFeedback
+    from robotau_jax.design import drive_linearization, lqr_drive_gains
 
     prob = short_problem
     g, cl = lqr_drive_gains(prob.model, prob.p, prob.y0, prob.u_hold, T.FSF_WEIGHTS)

@@ -15,7 +15,6 @@ import pytest
 
 import bench
 import numpy_model
-import robotau_jax  # noqa: F401  (float64)
 from identification import sweep as S
 from robotau_jax import preset
 from robotau_jax.models import Lagrange
@@ -100,7 +99,7 @@ def test_diverging_member_is_marked(step_case):
 def test_two_devices_equal_one():
     script = textwrap.dedent("""
         import json, numpy as np, jax
-        import robotau_jax
+        jax.config.update("jax_enable_x64", True)
         from identification import sweep as S
         from robotau_jax import preset
         from robotau_jax.models import Lagrange

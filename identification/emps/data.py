@@ -172,7 +172,7 @@ def acceleration_like_for_like(data: EmpsData, sim: dict, border: int = BORDER) 
 
     The benchmark compares the raw model acceleration with a 100 Hz zero-phase filtered
     measurement, so a model that were exact would still show the filter's rounding of
-    every step of force (the pulses); this variant removes that floor.
+    every step of force (the pulses); this variant removes that limit.
     """
     qf = butter_filtfilt(np.asarray(sim["q"]))
     a = np.gradient(np.gradient(qf, data.dt), data.dt)
