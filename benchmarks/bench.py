@@ -37,7 +37,6 @@ not by the run length.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -541,18 +540,9 @@ def _bench(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """The benchmark's command line; errors are one line (with ``--json``, ``{"error": …}``)."""
-    args = build_parser().parse_args(argv)
-    try:
-        return _bench(args)
-    except (ValueError, FileNotFoundError, RuntimeError) as e:
-        msg = str(e) or e.__class__.__name__
-        if args.json:
-            print(json.dumps({"error": msg}))
-        print(f"{PROG}: error: {msg}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    from identification.cli import run_guarded
+
+    return run_guarded(PROG, _bench, build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -32,8 +32,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-import jax  # noqa: E402
-
 jax.config.update("jax_enable_x64", True)
 
 from identification import identify as idf  # noqa: E402
@@ -183,7 +181,7 @@ def compare_scipy(prob, z0, max_iter, max_nfev, diff_step, budget_s):
     w = 1.0 / idf.PRIOR_SIGMA
     f = jax.jit(lambda z: jnp.concatenate([prob.residual(z, forward=False), w * (z - jnp.asarray(z0))]))
     f(jnp.asarray(z0)).block_until_ready()      # both compiled before timing (ours: by the floors runs)
-    solve._solver_functions(prob, "lm", 1e-6, 1e-8, 0.05, w)
+    solve.compiled_solver(prob, "lm", 1e-6, 1e-8, 0.05, w)
     t = time.perf_counter()
     ours = solve.run(prob, z0[None, :], optimizer="lm", max_iter=max_iter, rtol=1e-6, atol=1e-8, lr=0.05,
                     checkpoint=None, resume=False, progress=True, callback=None, fingerprint="scipy-cmp",

@@ -23,8 +23,6 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import jax  # noqa: E402
-
 jax.config.update("jax_enable_x64", True)
 
 import robotau_jax as R  # noqa: E402

@@ -51,6 +51,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def run_guarded(prog: str, func, args) -> int:
+    """``func(args)`` with every user-facing error as one line on stderr (and, with ``--json``,
+    one JSON object ``{"error": …}`` on stdout), exit status 2; Ctrl-C is status 130."""
+    try:
+        return int(func(args) or 0)
+    except (CLIError, ValueError, FileNotFoundError, RuntimeError) as e:
+        msg = str(e) or e.__class__.__name__
+        if getattr(args, "json", False):
+            print(json.dumps({"error": msg}))
+        print(f"{prog}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+
+
 def main(argv: list[str] | None = None) -> int:
     import jax
 
@@ -59,20 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     from identification.progress import show_log_messages
 
     show_log_messages()
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        rc = args.func(args)
-    except (CLIError, ValueError, FileNotFoundError, RuntimeError) as e:
-        msg = str(e) or e.__class__.__name__
-        if getattr(args, "json", False):
-            print(json.dumps({"error": msg}))
-        print(f"robotau {args.command}: error: {msg}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"robotau {args.command}: interrupted", file=sys.stderr)
-        return 130
-    return int(rc or 0)
+    args = build_parser().parse_args(argv)
+    return run_guarded(f"robotau {args.command}", args.func, args)
 
 
 if __name__ == "__main__":

@@ -90,8 +90,7 @@ def group_initial_values(p0: Params, groups: Sequence[Sequence[str]]) -> np.ndar
         bad = [n for n, v in zip(g, vals) if v <= 0]
         if bad:
             raise ValueError(f"estimate: initial value of {bad} is {min(vals)}; parameters are "
-                             "estimated in log space and need a positive starting value "
-                             "(give one with --init)")
+                             "estimated in log space and need a positive starting value")
         g0.append(sum(vals))
     return np.asarray(g0)
 
@@ -146,5 +145,19 @@ def dphys_dfree(names, z, *, signed=frozenset(), fraction=frozenset()):
     return jnp.stack(d)
 
 
+def signed_log(values: dict) -> tuple[dict, dict]:
+    """Log-magnitudes and signs of a dict of arrays (e.g. controller gains, whose signs are
+    fixed by the design and whose magnitudes span decades): ``v = sign·exp(θ)``; zeros map to
+    θ = 0 and stay zero through :func:`from_signed_log`'s ``free`` mask."""
+    return ({k: jnp.log(jnp.abs(jnp.where(v == 0, 1.0, v))) for k, v in values.items()},
+            {k: jnp.sign(v) for k, v in values.items()})
+
+
+def from_signed_log(theta: dict, signs: dict, fixed: dict, free: dict) -> dict:
+    """Inverse of :func:`signed_log` where ``free``; ``fixed`` values elsewhere."""
+    return {k: jnp.where(free[k], signs[k] * jnp.exp(theta[k]), fixed[k]) for k in fixed}
+
+
 __all__ = ["BASE_GROUPS_UNKNOWN", "SUMS", "dphys_dfree", "from_free", "group_initial_values",
-           "group_name", "parse_estimate", "scale_groups", "start_points", "to_free"]
+           "from_signed_log", "group_name", "parse_estimate", "scale_groups", "signed_log",
+           "start_points", "to_free"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -124,3 +125,129 @@ def plot_identification(path, t, signals, meas, sim, run: dict, result: dict, g0
         fig.colorbar(im, ax=ax, fraction=0.046)
 
     plot_signals(path, t, signals, meas, sim, title=title, extra=extra)
+
+
+def plot_simulation(path, cols, title):
+    """Link positions and voltages of ``robotau simulate``."""
+    plt = pyplot()
+    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    t = cols["t"]
+    for ax, c, unit in zip(axes, ("theta", "r", "z"), ("rad", "m", "m")):
+        ax.plot(t, cols[c], label=f"{c} (link)")
+        ax.set_ylabel(f"{c} [{unit}]")
+        ax.grid(True)
+    for c in ("u_b", "u_h", "u_v"):
+        axes[3].plot(t, cols[c], label=c)
+    axes[3].set_ylabel("voltage [V]")
+    axes[3].set_xlabel("t [s]")
+    axes[3].legend()
+    axes[3].grid(True)
+    axes[0].set_title(title)
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def plot_appendix_g(res: dict, plot_dir) -> list[str]:
+    """Figuras 24 and 26: the reduced vertical model's closed-loop step with the thesis's K1,
+    without and with K2 = 100 (arrays from :func:`identification.thesis.appendix_g_step`)."""
+    plt = pyplot()
+    paths = []
+    for name, title in (("fig24", "POSIÇÃO: ALOCAÇÃO DE PÓLOS (Figura 24)"),
+                        ("fig26", "POSIÇÃO: ALOCAÇÃO DE PÓLOS + GANHO PROPORCIONAL (Figura 26)")):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.plot(res["t"], res[f"{name}_printed_eq98"], label="K1 as printed (eq. 98)")
+        ax.plot(res["t"], res[f"{name}_placed"], "--", label="K1 from place_poles")
+        if name == "fig26":
+            ax.axhline(1.0, color="k", lw=0.5)
+        ax.set(title=title, xlabel="Tempo (s)", ylabel="Translação do eixo vertical (m)")
+        ax.grid(True)
+        ax.legend()
+        path = Path(plot_dir) / f"{name}.png"
+        atomic_savefig(fig, path)
+        plt.close(fig)
+        paths.append(str(path))
+    return paths
+
+
+def plot_tracking(a, path, title):
+    """Joint errors and the Cartesian path of a tracking run (``robotau track``)."""
+    plt = pyplot()
+    fig, axs = plt.subplots(2, 2, figsize=(10, 7))
+    names = ("θ [rad]", "r [m]", "z [m]")
+    for j in range(3):
+        ax = axs.flat[j]
+        ax.plot(a["ts"], a["q_ref"][:, j] - a["q"][:, j])
+        ax.set(xlabel="t [s]", ylabel=f"error {names[j]}")
+        ax.grid(True)
+    ax = axs.flat[3]
+    ax.plot(a["p_ref"][:, 0], a["p_ref"][:, 1], "k--", label="reference")
+    ax.plot(a["p"][:, 0], a["p"][:, 1], label="arm")
+    ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal")
+    ax.legend()
+    ax.grid(True)
+    fig.suptitle(title)
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def plot_sweep(path, specs, values, res, metric, *, grid: bool, log: bool) -> None:
+    """A sweep's metric over one parameter (a line), or two (a heat map on a grid, a scatter
+    for random samples); failed members marked."""
+    plt = pyplot()
+    z = np.where(res["ok"].astype(bool), res[metric], np.nan)
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    names = [s.name for s in specs]
+    if len(specs) == 2 and grid:
+        a, b = specs
+        zz = z.reshape(a.n, b.n)
+        xa, xb = np.unique(values[a.name]), np.unique(values[b.name])
+        im = ax.pcolormesh(xb, xa, np.ma.masked_invalid(zz), shading="nearest")
+        bad = ~np.isfinite(zz)
+        if bad.any():
+            ii, jj = np.nonzero(bad)
+            ax.plot(xb[jj], xa[ii], "kx", ms=6, label="failed")
+            ax.legend(loc="upper right", fontsize=8)
+        fig.colorbar(im, ax=ax, label=metric)
+        ax.set_xlabel(b.name)
+        ax.set_ylabel(a.name)
+    elif len(specs) == 2:
+        sc = ax.scatter(values[names[1]], values[names[0]], c=z, s=18)
+        fig.colorbar(sc, ax=ax, label=metric)
+        ax.set_xlabel(names[1])
+        ax.set_ylabel(names[0])
+    else:
+        x = values[names[0]]
+        order = np.argsort(x)
+        ax.plot(x[order], z[order], "o-" if grid and len(specs) == 1 else "o", ms=3)
+        ax.set_xlabel(names[0] + ("" if len(specs) == 1 else " (other parameters vary)"))
+        ax.set_ylabel(metric)
+    if log:
+        ax.set_xscale("log")
+        if len(specs) == 2:
+            ax.set_yscale("log")
+    ax.set_title(f"robotau sweep: {metric}")
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def plot_figure22(f: dict, path) -> None:
+    """Figura 22 from :func:`identification.thesis.figure22`."""
+    plt = pyplot()
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    ts, ys = f["ts"], f["ys"]
+    ax[0].plot(ts, ys[:, 6] / f["iv"] * f["rp3v"], label="motor θ1v·rp3v/iv [m]")
+    ax[0].plot(ts, ys[:, 7] * f["rp3v"], label="shaft θ2v·rp3v [m]")
+    ax[0].plot(ts, ys[:, 8], label="carriage z [m]")
+    ax[0].set_title("(a) eqs. 80-82, Uv = 1 V step: free integrator")
+    ax[0].set_xlabel("t [s]")
+    ax[0].legend()
+    ax[0].grid(True)
+    ax[1].semilogy(f["t_red"], f["z_red"])
+    ax[1].set_title("(b) reduced model (eqs. 88-95), Apêndice G input: pole +41.8")
+    ax[1].set_xlabel("t [s]")
+    ax[1].set_ylabel("|z| = rp4v·|θ2v| [m]")
+    ax[1].grid(True, which="both")
+    fig.suptitle("Figura 22 - Resposta do elo vertical (sistema instável), reproduced")
+    atomic_savefig(fig, path)
+    plt.close(fig)
+

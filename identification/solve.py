@@ -48,13 +48,21 @@ def _restore(fresh, leaves: list[np.ndarray]):
     return eqx.combine(dyn, static)
 
 
-def _solver_functions(problem, optimizer: str, rtol: float, atol: float, lr: float,
-                      w_prior: float):
+def compiled_solver(problem, optimizer: str, rtol: float, atol: float, lr: float,
+                      w_prior: float, with_args: bool = False):
     """Vmapped, jitted ``init(Z, (C, scale))`` and ``step(Z, state, (C, scale))``, cached on the
-    problem so that successive runs on the same recording compile once."""
-    key = (optimizer, rtol, atol, lr, w_prior)
+    problem so that successive runs on the same recording compile once (call it ahead of a
+    timed run to leave compilation out). ``with_args``: the functions take ``(C, scale, A)``
+    and pass ``args=A`` (per start) to ``problem.residual`` (see :func:`run`'s
+    ``residual_args``)."""
+    key = (optimizer, rtol, atol, lr, w_prior) + (("args",) if with_args else ())
     if key in problem._compiled:
         return problem._compiled[key]
+
+    def residual(z, args, forward):
+        if with_args:
+            return problem.residual(z, forward=forward, scale=args[1], args=args[2])
+        return problem.residual(z, forward=forward, scale=args[1])
     P = problem.P
     f_struct = jax.ShapeDtypeStruct((problem.m + P,), jnp.float64)
     tags = frozenset()
@@ -62,8 +70,8 @@ def _solver_functions(problem, optimizer: str, rtol: float, atol: float, lr: flo
         solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
 
         def fn(z, args):
-            c, scale = args
-            r = problem.residual(z, forward=True, scale=scale)
+            c, scale = args[0], args[1]
+            r = residual(z, args, True)
             return jnp.concatenate([r, w_prior * scale * (z - c)]), None
 
         def init1(z, args):
@@ -83,8 +91,8 @@ def _solver_functions(problem, optimizer: str, rtol: float, atol: float, lr: flo
         opt = optax.adam(lr)
 
         def obj(z, args):
-            c, scale = args
-            r = problem.residual(z, forward=False, scale=scale)
+            c, scale = args[0], args[1]
+            r = residual(z, args, False)
             return 0.5 * jnp.sum(r ** 2) + 0.5 * jnp.sum((w_prior * scale * (z - c)) ** 2)
 
         def init1(z, args):
@@ -103,7 +111,8 @@ def _solver_functions(problem, optimizer: str, rtol: float, atol: float, lr: flo
     return out
 
 
-def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, optimizer: str):
+def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, optimizer: str,
+              ftol: float = FTOL, xtol: float = XTOL):
     """The stop rule, per start.
 
     Converged: the cost has stopped moving statistically, i.e. over the last
@@ -121,7 +130,7 @@ def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, opti
         return np.zeros_like(accepted)
     best_now = np.min(np.asarray(hist_loss), axis=0)
     best_before = np.min(np.asarray(hist_loss[:-STALL_ITERS]), axis=0)
-    stalled = (best_before - best_now) <= FTOL * 2.0 * best_now / m
+    stalled = (best_before - best_now) <= ftol * 2.0 * best_now / m
     # On (nearly) noiseless data σ̂² itself shrinks every iteration, so also stop
     # once the log-parameters have stopped moving.
     recent = np.asarray(hist_z[-STALL_ITERS:])
@@ -131,19 +140,26 @@ def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, opti
     # At the limit set by the simulation's own error (noiseless data) LM can also
     # reject every step: once it has rejected STALL_ITERS in a row and the step it
     # would try next is below XTOL, no step the simulation resolves lowers the cost.
-    at_limit = (np.asarray(rejections) >= STALL_ITERS) & (np.asarray(proposal) <= XTOL)
-    done = (stalled & accepted) | ((moved <= XTOL) & (moved > 0)) | at_limit
+    at_limit = (np.asarray(rejections) >= STALL_ITERS) & (np.asarray(proposal) <= xtol)
+    done = (stalled & accepted) | ((moved <= xtol) & (moved > 0)) | at_limit
     return done
 
 
 def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
          atol: float, lr: float, checkpoint: Path | None, resume: bool, progress: bool,
          callback: Callable | None, fingerprint: str, prior_center: np.ndarray | None = None,
-         prior_sigma: float | None = None) -> dict:
+         prior_sigma: float | None = None, residual_args=None, ftol: float | None = None,
+         xtol: float | None = None) -> dict:
     """Run every start in lockstep (vmapped) until each has converged or ``max_iter``; the
     prior on start i is centred at ``prior_center[i]``. With ``checkpoint``, the complete solver
     state of every start is saved after every iteration; ``resume`` continues from it exactly
-    (``fingerprint`` must match the run that wrote it)."""
+    (``fingerprint`` must match the run that wrote it).
+
+    ``residual_args``: a pytree of arrays the residuals depend on without being parameters
+    (e.g. per-channel weights), passed as ``args=`` to ``problem.residual`` and
+    ``problem.primal_residual``; traced, so that a new value does not recompile.
+    ``ftol``, ``xtol``: the stop rule's tolerances (:func:`converged`; default
+    :data:`FTOL`, :data:`XTOL`)."""
     n, P = Z0.shape
     prior_sigma = PRIOR_SIGMA if prior_sigma is None else prior_sigma
     C = jnp.zeros((n, P)) if prior_center is None else jnp.asarray(prior_center)
@@ -151,9 +167,17 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
 
     # LM's damping starts at 1 (optimistix): scale each start's residuals so that ‖r(z₀)‖ = 1;
     # a unit step in log space is then of the order of the first Gauss–Newton step.
-    r0 = [np.asarray(problem.primal_residual(z)) for z in Z0]
+    with_args = residual_args is not None
+    r0 = [np.asarray(problem.primal_residual(z, args=residual_args) if with_args
+                     else problem.primal_residual(z)) for z in Z0]
     scale = jnp.asarray([1.0 / max(float(np.linalg.norm(r)), 1e-300) for r in r0])
-    init_v, step_v = _solver_functions(problem, optimizer, rtol, atol, lr, w_prior)
+    init_v, step_v = compiled_solver(problem, optimizer, rtol, atol, lr, w_prior, with_args)
+    args = (C, scale)
+    if with_args:
+        args += (jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)),
+                                        residual_args),)
+    ftol = FTOL if ftol is None else ftol
+    xtol = XTOL if xtol is None else xtol
 
     Z = jnp.asarray(Z0)
     it0 = 0
@@ -169,7 +193,7 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
             raise ValueError(f"{checkpoint}: checkpoint belongs to a different run (recording, "
                              "parameters, options or starts differ); delete it or drop --resume")
         Z = jnp.asarray(ck["Z"])
-        fresh = init_v(Z, (C, scale))
+        fresh = init_v(Z, args)
         state = _restore(fresh, [ck[f"s{k}"] for k in range(int(ck["n_state"]))])
         it0 = int(ck["iteration"])
         hist_loss = list(ck["hist_loss"])
@@ -178,7 +202,7 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
         elapsed0 = float(ck["elapsed"])
         resumed = True
     else:
-        state = init_v(Z, (C, scale))
+        state = init_v(Z, args)
         hist_loss = [np.array([0.5 * float(r @ r) for r in r0])]
         hist_z = [np.asarray(Z)]
     bar = progress_bar(max_iter, "identify", enabled=progress)
@@ -186,13 +210,13 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
     it = it0
     try:
         while it < max_iter and not np.all(done_at >= 0):
-            Zn, state, done, loss, proposal, rejections = step_v(Z, state, (C, scale))
+            Zn, state, done, loss, proposal, rejections = step_v(Z, state, args)
             Z = Zn
             it += 1
             accepted = np.asarray(done)
             hist_loss.append(np.asarray(loss) / np.asarray(scale) ** 2)
             done = converged(hist_loss, hist_z, np.asarray(Z), accepted, np.asarray(proposal),
-                             np.asarray(rejections), problem.m, optimizer)
+                             np.asarray(rejections), problem.m, optimizer, ftol=ftol, xtol=xtol)
             done_at = np.where((done_at < 0) & done, it, done_at)
             hist_z.append(np.asarray(Z))
             if checkpoint is not None:

@@ -108,11 +108,11 @@ def _check_specs(specs: Sequence[ParamSpec], log: bool) -> None:
     names = [s.name for s in specs]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
-        raise ValueError(f"--param: parameter(s) {dup} given more than once")
+        raise ValueError(f"sweep: parameter(s) {dup} given more than once")
     if log:
         bad = [s.name for s in specs if s.lo <= 0]
         if bad:
-            raise ValueError(f"--log needs LO > 0; not so for {bad}")
+            raise ValueError(f"a logarithmic sweep needs LO > 0; not so for {bad}")
 
 
 def grid(specs: Sequence[ParamSpec], log: bool = False) -> dict[str, np.ndarray]:
@@ -121,7 +121,7 @@ def grid(specs: Sequence[ParamSpec], log: bool = False) -> dict[str, np.ndarray]
     axes = []
     for s in specs:
         if s.n is None:
-            raise ValueError(f"--param {s.name}: a grid needs N (NAME=LO:HI:N)")
+            raise ValueError(f"parameter {s.name}: a grid needs N (NAME=LO:HI:N)")
         axes.append(np.geomspace(s.lo, s.hi, s.n) if log else np.linspace(s.lo, s.hi, s.n))
     mesh = np.meshgrid(*axes, indexing="ij")
     return {s.name: m.ravel() for s, m in zip(specs, mesh)}
@@ -132,7 +132,7 @@ def random_samples(specs: Sequence[ParamSpec], n: int, log: bool = False,
     """``n`` independent uniform (or log-uniform with ``log``) draws in each ``[LO, HI]``."""
     _check_specs(specs, log)
     if n < 1:
-        raise ValueError("--samples must be at least 1")
+        raise ValueError("the number of random samples must be at least 1")
     rng = np.random.default_rng(seed)
     out = {}
     for s in specs:

@@ -64,6 +64,7 @@ from robotau_jax.params import UNKNOWN_NAMES, Params, preset
 from robotau_jax.references import StepReference
 from robotau_jax.simulate import simulate
 
+from .parametrization import from_signed_log, signed_log
 from .progress import progress_bar
 
 JOINT_NAMES = ("base", "horizontal", "vertical")
@@ -218,15 +219,6 @@ def free_masks(kind: str, gains: dict, mask: np.ndarray) -> dict:
     return out
 
 
-def to_log(gains: dict):
-    return ({k: jnp.log(jnp.abs(jnp.where(v == 0, 1.0, v))) for k, v in gains.items()},
-            {k: jnp.sign(v) for k, v in gains.items()})
-
-
-def from_log(theta: dict, signs: dict, fixed: dict, free: dict) -> dict:
-    return {k: jnp.where(free[k], signs[k] * jnp.exp(theta[k]), fixed[k]) for k in fixed}
-
-
 # ---------------------------------------------------------------------------------------------
 def run_step(kind, gains, prob: StepProblem, p_plant=None, y0=None, *, max_steps=30_000,
              throw=True):
@@ -282,14 +274,14 @@ def tune(kind: str, prob: StepProblem, *, steps: int = 60, lr: float = 0.1, loss
     g0 = initial_gains(kind, prob.p, prob) if init is None else init
     g0 = {k: jnp.asarray(v, float) for k, v in g0.items()}
     free = free_masks(kind, g0, prob.mask)
-    theta, signs = to_log(g0)
+    theta, signs = signed_log(g0)
 
     if robust:
         plants = sample_plants(prob.p, robust, spread, seed)
         y0s = batch_equilibria(prob, plants)
 
         def objective(th):
-            g = from_log(th, signs, g0, free)
+            g = from_signed_log(th, signs, g0, free)
 
             def one(pp, y0):
                 tr = run_step(kind, g, prob, pp, y0, throw=False)
@@ -298,7 +290,7 @@ def tune(kind: str, prob: StepProblem, *, steps: int = 60, lr: float = 0.1, loss
             return jnp.mean(jax.vmap(one)(plants, y0s))
     else:
         def objective(th):
-            g = from_log(th, signs, g0, free)
+            g = from_signed_log(th, signs, g0, free)
             tr = run_step(kind, g, prob, throw=False)
             return jnp.where(tr.ok, step_loss(tr, prob, prob.p, loss), 1e3)
 
@@ -326,4 +318,4 @@ def tune(kind: str, prob: StepProblem, *, steps: int = 60, lr: float = 0.1, loss
             bar.update(1)
             bar.set_postfix_str(f"loss {val:.5g} (best {best[0]:.5g})")
             theta, state = update(theta, state, grad)
-    return from_log(best[1], signs, g0, free), history
+    return from_signed_log(best[1], signs, g0, free), history

@@ -17,9 +17,8 @@ made the reverse-mode gradient 1e74–1e83 against central differences of 1e-13�
 
 The remedy is a cap on the step: ``h ≤ safety · h_stable`` with h_stable the largest h with
 ``|R(hλ)| ≤ 1`` for every decaying eigenvalue λ of the vector field's Jacobian at the start
-(rounded down to a power of 2^(1/8), see :func:`max_stable_step`). It costs no steps on the
-bench's 16 s task: 8368 either way, 8358 accepted and 10 rejected with the cap (1.953 ms),
-7776 accepted and 592 rejected at the edge without it (a scratch run, not kept).
+(rounded down to a power of 2^(1/8), see :func:`max_stable_step`): the step at which an
+adaptive solver would otherwise hover, accepting and rejecting steps at the region's edge.
 
 Eigenvalues with Re λ ≥ 0 (growing modes, or undamped ones) are left out: the exact
 solution does not decay there either. Along rays close to the imaginary axis the region's

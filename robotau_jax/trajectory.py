@@ -37,7 +37,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .kinematics import D_THESIS, fk, ik, joint_rates, within_limits
-from .lspb import LSPB, check_duration, lspb
+from .lspb import LSPB, lspb
 
 __all__ = [
     "ArcPath", "CartesianRef", "CartesianTrajectory", "JointRef",

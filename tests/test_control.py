@@ -120,7 +120,6 @@ def short_problem():
 
 
 def test_loss_gradient_matches_finite_difference(short_problem):
-    from identification import evaluation as E
     from identification import tune as T
 
     prob = short_problem
@@ -139,7 +138,6 @@ def test_loss_gradient_matches_finite_difference(short_problem):
 
 
 def test_few_adam_steps_reduce_loss(short_problem):
-    from identification import evaluation as E
     from identification import tune as T
 
     _, hist = T.tune("pid", short_problem, steps=4, lr=0.05)
@@ -178,7 +176,6 @@ def test_full_state_lqi_stable_and_tracks_step(short_problem):
 
 
 def test_full_state_gradient_matches_finite_difference(short_problem):
-    from identification import evaluation as E
     from identification import tune as T
 
     prob = short_problem

@@ -2,7 +2,7 @@
 
 The recordings are not part of the repository: tests that need them read
 ``$ROBOTAU_EMPS_DIR`` or ``../shared/data/emps`` and skip, saying so, where it is absent.
-The full identification floors run in ``benchmarks/emps_bench.py``.
+The full study runs in ``benchmarks/emps_bench.py``.
 """
 
 from __future__ import annotations

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,7 +12,6 @@ import pytest
 from identification import identify as idf
 from identification import solve
 from identification.recording import load_recording, save_recording, sidecar_path
-from identification.replay import closed_loop
 from identification.synthesis import RecordOptions, synthesize
 from robotau_jax.params import preset
 

@@ -73,67 +73,21 @@ def cmd_place(args):
     out = {"K": K.tolist(), "closed_loop_poles": [[float(z.real), float(z.imag)] for z in cl],
            "rows": ["Uv", "g"], "columns": ["theta1v", "dtheta1v", "theta2v"], "preset": args.preset}
     if args.plot_dir:
-        out["figures"] = thesis_figures(p, K, Path(args.plot_dir))
+        from identification.plots import plot_appendix_g
+        from identification.thesis import appendix_g_step
+
         ag = appendix_g_step(p, K)
-        ag.pop("_arrays")
+        out["figures"] = plot_appendix_g(ag.pop("_arrays"), Path(args.plot_dir))
         out["z_at_2s"] = ag
     emit(args, out)
     return 0
-
-
-def appendix_g_step(p, K):
-    """Apêndice G's lsim: u = [0; 0; 1] (the unit reference enters the g column of B), output
-    θ2v, plotted as z = rp4v·θ2v; sysc1 = ss(A − BK, B), sysc2 = ss(A − BK, 100·B)."""
-    import numpy as np
-    import scipy.signal
-
-    from robotau_jax.models import thesis_reduced_vertical
-
-    A, B = (np.asarray(m, float) for m in thesis_reduced_vertical(p))
-    t = np.arange(0.0, 2.0 + 5e-4, 1e-3)
-    u = np.stack([np.zeros_like(t), np.ones_like(t)], axis=1)
-    C = np.array([[0.0, 0.0, 1.0]])
-    res = {"t": t}
-    K_thesis = np.array([[-10264.11, -8.10, 30817.61], [5223.00, 0.0, -14923.96]])  # eq. 98
-    for tag, KK in (("placed", K), ("printed_eq98", K_thesis)):
-        for name, scale in (("fig24", 1.0), ("fig26", 100.0)):
-            sys_ = scipy.signal.StateSpace(A - B @ KK, B * scale, C, np.zeros((1, 2)))
-            _, y, _ = scipy.signal.lsim(sys_, u, t)
-            res[f"{name}_{tag}"] = y * float(p.rp4v)
-    return {k: (float(v[-1]) if k != "t" else None) for k, v in res.items() if k != "t"} | {
-        "_arrays": res}
-
-
-def thesis_figures(p, K, plot_dir: Path) -> list[str]:
-    from identification.io import atomic_savefig, pyplot
-
-    res = appendix_g_step(p, K)["_arrays"]
-    plt = pyplot()
-    paths = []
-    for name, title in (("fig24", "POSIÇÃO: ALOCAÇÃO DE PÓLOS (Figura 24)"),
-                        ("fig26", "POSIÇÃO: ALOCAÇÃO DE PÓLOS + GANHO PROPORCIONAL (Figura 26)")):
-        fig, ax = plt.subplots(figsize=(6, 4))
-        ax.plot(res["t"], res[f"{name}_printed_eq98"], label="K1 as printed (eq. 98)")
-        ax.plot(res["t"], res[f"{name}_placed"], "--", label="K1 from place_poles")
-        if name == "fig26":
-            ax.axhline(1.0, color="k", lw=0.5)
-        ax.set(title=title, xlabel="Tempo (s)", ylabel="Translação do eixo vertical (m)")
-        ax.grid(True)
-        ax.legend()
-        path = plot_dir / f"{name}.png"
-        atomic_savefig(fig, path)
-        plt.close(fig)
-        paths.append(str(path))
-    return paths
 
 
 # ---------------------------------------------------------------------------------------------
 def cmd_tune(args):
     import json
 
-    from identification import evaluation as E
     from identification import tune as T
-    from robotau_jax import design as D
     from identification.cli import emit, CLIError
     from identification.io import atomic_write_text
 
@@ -161,7 +115,6 @@ def compare(kind, prob, *, steps=40, lr=0.05, loss="ise", robust=0, spread=0.3, 
     exist) and the tuned controller on the same plant and step."""
     from identification import evaluation as E
     from identification import tune as T
-    from robotau_jax import design as D
 
     baseline_kind, baseline_gains, note = baseline_for(prob)
     base = E.evaluate(baseline_kind, baseline_gains, prob)
@@ -188,7 +141,6 @@ def compare(kind, prob, *, steps=40, lr=0.05, loss="ise", robust=0, spread=0.3, 
 def baseline_for(prob):
     """The thesis's design where it applies and is stable on this plant, else classical PID."""
     from identification import evaluation as E
-    from identification import tune as T
     from robotau_jax import design as D
 
     mask = prob.mask
@@ -212,7 +164,6 @@ def cmd_track(args):
 
     from identification import evaluation as E
     from identification import tune as T
-    from robotau_jax import design as D
     from identification.cli import emit, CLIError
     from robotau_jax.params import preset
 
@@ -231,29 +182,9 @@ def cmd_track(args):
     res, arrays = out
     res.update(path=args.path, controller=args.controller, model="lagrange")
     if args.plot:
+        from identification.plots import plot_tracking
+
         plot_tracking(arrays, args.plot, f"{args.controller} on the thesis's {args.path}")
         res["plot"] = args.plot
     emit(args, res)
     return 0
-
-
-def plot_tracking(a, path, title):
-    from identification.io import atomic_savefig, pyplot
-
-    plt = pyplot()
-    fig, axs = plt.subplots(2, 2, figsize=(10, 7))
-    names = ("θ [rad]", "r [m]", "z [m]")
-    for j in range(3):
-        ax = axs.flat[j]
-        ax.plot(a["ts"], a["q_ref"][:, j] - a["q"][:, j])
-        ax.set(xlabel="t [s]", ylabel=f"error {names[j]}")
-        ax.grid(True)
-    ax = axs.flat[3]
-    ax.plot(a["p_ref"][:, 0], a["p_ref"][:, 1], "k--", label="reference")
-    ax.plot(a["p"][:, 0], a["p"][:, 1], label="arm")
-    ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal")
-    ax.legend()
-    ax.grid(True)
-    fig.suptitle(title)
-    atomic_savefig(fig, path)
-    plt.close(fig)

@@ -125,33 +125,14 @@ def run_simulate(args):
         cols["d" + c] = ys[:, N_Q + idx]
     write_table(args.out, cols, protect=protect)
     if args.plot:
-        _plot_simulation(args.plot, cols, f"{args.model} model")
+        from identification.plots import plot_simulation
+
+        plot_simulation(args.plot, cols, f"{args.model} model")
     summary = {"out": args.out, "samples": n, "duration_s": duration, "model": args.model,
                "solver_steps": int(tr.num_steps),
                "final": {c: float(cols[c][-1]) for c in LINK_COLS + MOTOR_COLS}}
     emit(args, summary, f"wrote {args.out} ({n} samples, {int(tr.num_steps)} solver steps)")
     return 0
-
-
-def _plot_simulation(path, cols, title):
-    from identification.io import atomic_savefig, pyplot
-
-    plt = pyplot()
-    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
-    t = cols["t"]
-    for ax, c, unit in zip(axes, LINK_COLS, ("rad", "m", "m")):
-        ax.plot(t, cols[c], label=f"{c} (link)")
-        ax.set_ylabel(f"{c} [{unit}]")
-        ax.grid(True)
-    for c in INPUT_COLS:
-        axes[3].plot(t, cols[c], label=c)
-    axes[3].set_ylabel("voltage [V]")
-    axes[3].set_xlabel("t [s]")
-    axes[3].legend()
-    axes[3].grid(True)
-    axes[0].set_title(title)
-    atomic_savefig(fig, path)
-    plt.close(fig)
 
 
 def _operating_point(text):
@@ -170,8 +151,6 @@ def _operating_point(text):
 
 
 def run_poles(args):
-    import numpy as np
-
     from robotau_jax.linearize import joint_block, linearize, poles
     from robotau_jax.models import initial_state, thesis_reduced_vertical
 
@@ -195,57 +174,15 @@ def run_poles(args):
 
 
 def run_figure22(args):
-    """Figura 22: the vertical link in open loop, as the thesis computed it.
+    """Figura 22: the vertical link in open loop, as the thesis computed it
+    (:func:`identification.thesis.figure22`)."""
+    from identification.plots import plot_figure22
+    from identification.thesis import figure22
 
-    Two panels. (a) eqs. 80-82 (the ``thesis`` model with Apêndice G numbers) after a 1 V
-    step on Uv: the motor and the intermediate shaft drift without bound (the free pole at 0)
-    while the carriage z only sags under gravity, because eq. 82 does not see the motor
-    (erratum 5). (b) the reduced model of eqs. 88-95 driven as Apêndice G drives it
-    (``lsim`` with u = [0; 0; 1]): the output z = rp4v·θ2v grows like e^{41.8 t}.
-    """
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-    from scipy.signal import lsim
-
-    from identification.io import atomic_savefig, pyplot
-    from robotau_jax.models import Thesis, initial_state, thesis_reduced_vertical
-    from robotau_jax.params import preset
-    from robotau_jax.inputs import step_input
-    from robotau_jax.simulate import run_checked, simulate
-
-    p = preset("thesis_appendix_g")
-    m = Thesis()
-    ts = jnp.linspace(0.0, args.duration, 1001)
-    y0 = initial_state(m, p, (0.0, 0.5, 0.0))
-    tr = run_checked(jax.jit(lambda: simulate(m, p, y0, ts, input=step_input("v", 1.0))))
-    A, B = thesis_reduced_vertical(p)
-    t_red = np.linspace(0.0, min(args.duration, 0.25), 501)
-    C = np.array([[0.0, 0.0, 1.0]])
-    _, y_red, _ = lsim((np.asarray(A), np.asarray(B), C, np.zeros((1, 2))),
-                       np.column_stack([0 * t_red, np.ones_like(t_red)]), t_red)
-    plt = pyplot()
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-    ys = np.asarray(tr.ys)
-    ax[0].plot(ts, ys[:, 6] / p.iv * p.rp3v, label="motor θ1v·rp3v/iv [m]")
-    ax[0].plot(ts, ys[:, 7] * p.rp3v, label="shaft θ2v·rp3v [m]")
-    ax[0].plot(ts, ys[:, 8], label="carriage z [m]")
-    ax[0].set_title("(a) eqs. 80-82, Uv = 1 V step: free integrator")
-    ax[0].set_xlabel("t [s]")
-    ax[0].legend()
-    ax[0].grid(True)
-    ax[1].semilogy(t_red, np.abs(y_red) * p.rp4v)
-    ax[1].set_title("(b) reduced model (eqs. 88-95), Apêndice G input: pole +41.8")
-    ax[1].set_xlabel("t [s]")
-    ax[1].set_ylabel("|z| = rp4v·|θ2v| [m]")
-    ax[1].grid(True, which="both")
-    fig.suptitle("Figura 22 - Resposta do elo vertical (sistema instável), reproduced")
-    atomic_savefig(fig, args.out)
-    plt.close(fig)
-    growth = float(np.log(abs(y_red[-1]) / abs(y_red[len(y_red) // 2])) / (t_red[-1] - t_red[len(t_red) // 2]))
-    obj = {"out": args.out, "motor_drift_rad_per_s": float((ys[-1, 6] - ys[-101, 6]) / (ts[-1] - ts[-101])),
-           "z_final_m": float(ys[-1, 8]), "reduced_growth_rate_per_s": growth}
+    f = figure22(args.duration)
+    plot_figure22(f, args.out)
+    growth = f["reduced_growth_rate_per_s"]
+    obj = {"out": args.out, "motor_drift_rad_per_s": f["motor_drift_rad_per_s"],
+           "z_final_m": f["z_final_m"], "reduced_growth_rate_per_s": growth}
     emit(args, obj, f"wrote {args.out}; reduced model grows at {growth:.1f} 1/s (Tabela 8: +41.8)")
     return 0
-
-

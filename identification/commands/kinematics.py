@@ -7,7 +7,6 @@ Units are SI throughout (rad, m, s). Limits and the offset D come from ``--param
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 

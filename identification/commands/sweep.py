@@ -138,7 +138,6 @@ def run_sweep(args) -> int:
             raise CLIError("--coordinator needs --num-processes and --process-id")
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
-    import robotau_jax  # noqa: F401  (float64)
     from identification import sweep as S
     from identification.io import write_table
     from robotau_jax.models import get_model
@@ -172,7 +171,9 @@ def run_sweep(args) -> int:
             metric = args.metric or metric_names[0]
             if metric not in res:
                 raise CLIError(f"--metric {metric!r}: not a metric of this sweep; one of {metric_names}")
-            _plot(args.plot, specs, values, res, metric, grid=args.samples is None, log=args.log)
+            from identification.plots import plot_sweep
+
+            plot_sweep(args.plot, specs, values, res, metric, grid=args.samples is None, log=args.log)
             out["plot"] = args.plot
         good = res["ok"].astype(bool)
         summary = {k: (float(np.nanmin(res[k][good])), float(np.nanmax(res[k][good])))
@@ -183,46 +184,6 @@ def run_sweep(args) -> int:
         lines += [f"  {k:>20s}: {lo:.4g} .. {hi:.4g}" for k, (lo, hi) in summary.items()]
         emit(args, out, "\n".join(lines))
     return 0
-
-
-def _plot(path, specs, values, res, metric, *, grid: bool, log: bool) -> None:
-    from identification.io import atomic_savefig, pyplot
-
-    plt = pyplot()
-    z = np.where(res["ok"].astype(bool), res[metric], np.nan)
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    names = [s.name for s in specs]
-    if len(specs) == 2 and grid:
-        a, b = specs
-        zz = z.reshape(a.n, b.n)
-        xa, xb = np.unique(values[a.name]), np.unique(values[b.name])
-        im = ax.pcolormesh(xb, xa, np.ma.masked_invalid(zz), shading="nearest")
-        bad = ~np.isfinite(zz)
-        if bad.any():
-            ii, jj = np.nonzero(bad)
-            ax.plot(xb[jj], xa[ii], "kx", ms=6, label="failed")
-            ax.legend(loc="upper right", fontsize=8)
-        fig.colorbar(im, ax=ax, label=metric)
-        ax.set_xlabel(b.name)
-        ax.set_ylabel(a.name)
-    elif len(specs) == 2:
-        sc = ax.scatter(values[names[1]], values[names[0]], c=z, s=18)
-        fig.colorbar(sc, ax=ax, label=metric)
-        ax.set_xlabel(names[1])
-        ax.set_ylabel(names[0])
-    else:
-        x = values[names[0]]
-        order = np.argsort(x)
-        ax.plot(x[order], z[order], "o-" if grid and len(specs) == 1 else "o", ms=3)
-        ax.set_xlabel(names[0] + ("" if len(specs) == 1 else " (other parameters vary)"))
-        ax.set_ylabel(metric)
-    if log:
-        ax.set_xscale("log")
-        if len(specs) == 2:
-            ax.set_yscale("log")
-    ax.set_title(f"robotau sweep: {metric}")
-    atomic_savefig(fig, path)
-    plt.close(fig)
 
 
 __all__ = ["register"]

@@ -11,8 +11,9 @@ One concept per module:
     simulation     the closed loop of :mod:`robotau_jax.emps_axis` on a recording's
                    reference and pulses, and its errors against the measurement
     output_error   output-error identification through that differentiable loop
-                   (DIDIM-like) by Levenberg–Marquardt on the exact forward-mode Jacobian,
-                   with Gauss–Newton standard deviations and a separability analysis
+                   (DIDIM-like) by the shared Levenberg–Marquardt loop of
+                   :mod:`identification.solve` on the exact forward-mode Jacobian, with
+                   Gauss–Newton standard deviations and a separability analysis
     study          everything ``robotau emps`` reports
 
 Every public name of these modules is importable from here (``from identification import
@@ -27,15 +28,14 @@ from .data import (BORDER, DECIMATE, FILTER_HZ, FILTER_ORDER, PUBLISHED, REQUIRE
                    EmpsData, acceleration_like_for_like, butter_filtfilt, controller_residual,
                    default_data_dir, load_emps, measured_derivatives, relative_errors)
 from .idim import IDIM_COLUMNS, idim_ls
-from .output_error import (OutputError, gauss_newton_cov, identify, levenberg_marquardt,
-                           scipy_comparison, separability)
+from .output_error import OutputError, fit, gauss_newton_cov, identify, scipy_comparison, separability
 from .simulation import evaluate, loop_of, simulate_params, start_of
 from .study import EXTRA_START, run_study
 
 __all__ = ["BORDER", "DECIMATE", "EXTRA_START", "FILTER_HZ", "FILTER_ORDER", "IDIM_COLUMNS",
            "PUBLISHED", "REQUIRED", "SIGNALS", "EmpsData", "OutputError",
            "acceleration_like_for_like", "butter_filtfilt", "controller_residual",
-           "default_data_dir", "evaluate", "gauss_newton_cov", "identify", "idim_ls",
-           "levenberg_marquardt", "load_emps", "log", "loop_of", "measured_derivatives",
+           "default_data_dir", "evaluate", "fit", "gauss_newton_cov", "identify", "idim_ls",
+           "load_emps", "log", "loop_of", "measured_derivatives",
            "relative_errors", "run_study", "scipy_comparison", "separability",
            "simulate_params", "start_of"]

@@ -1,16 +1,18 @@
 r"""Output-error identification through the differentiable closed loop of
 :mod:`robotau_jax.emps_axis` (DIDIM-like: the model is simulated in the loop, driven by the
 reference ``qg`` and the recorded pulses, and its position and force are fitted to the
-recording), by Levenberg–Marquardt on the exact forward-mode Jacobian, with Gauss–Newton
-standard deviations and a separability analysis.
+recording), with Gauss–Newton standard deviations and a separability analysis.
+
+The fit is the project's Levenberg–Marquardt loop, :func:`identification.solve.run`
+(optimistix Levenberg–Marquardt on the exact forward-mode Jacobian of the ``lax.scan``
+closed loop, the loop's statistical stop rule), one start and no prior. It runs twice:
+once with channel weights set from the starting model, once more with the weights
+re-balanced at the first solution.
 
 The parameters are optimised in the free coordinates of
 :func:`identification.parametrization.to_free`: log for positive values, logit for the
 fractions in :data:`robotau_jax.emps_axis.FRACTION`, identity for the signed ones in
 :data:`robotau_jax.emps_axis.SIGNED`.
-
-The Levenberg–Marquardt here is its own single-start loop, not the shared optimistix one of
-:mod:`identification.solve`: the EMPS numbers in docs/emps.md were measured with it.
 """
 
 from __future__ import annotations
@@ -25,14 +27,19 @@ from identification.progress import log
 from .data import BORDER, EmpsData
 from .simulation import loop_of, start_of
 
-
 class OutputError:
-    """Weighted output-error residuals of the closed loop on one recording.
+    """Weighted output-error residuals of the closed loop on one recording, as a problem for
+    :func:`identification.solve.run`.
 
     ``r(z) = [(q_sim − qm)/s_q, (F_sim − F)/s_F]`` over the samples past ``BORDER``. The
-    scales ``s_q, s_F`` are the rms residuals of the starting model, so that position and
-    force carry equal weight whatever their units (one step of a maximum-likelihood
-    estimate with unknown per-channel noise levels).
+    scales ``s_q, s_F`` are the rms residuals of a reference model (:meth:`set_scales`), so
+    that position and force carry equal weight whatever their units (one step of a
+    maximum-likelihood estimate with unknown per-channel noise levels). The channel weights
+    ``(1/s_q, 1/s_F)`` are an argument of :meth:`residual` (``args``), so that new scales do
+    not recompile the solver.
+
+    Problem interface: ``P`` parameters, ``m`` data residuals, ``residual(z, *, forward,
+    scale, args)``, ``primal_residual(z, args=None)`` and the solver cache ``_compiled``.
     """
 
     def __init__(self, data: EmpsData, axis, names=None, fixed=None, scales=None):
@@ -52,6 +59,9 @@ class OutputError:
         qm = jnp.asarray(data.qm[BORDER:])
         F = jnp.asarray(data.force[BORDER:])
         self.scales = scales
+        self.P = len(self.names)
+        self.m = 2 * int(qm.shape[0])
+        self._compiled: dict = {}
         names_, fixed_ = self.names, {k: jnp.asarray(v) for k, v in self.fixed.items()}
 
         def raw(z):
@@ -59,26 +69,56 @@ class OutputError:
             s = ea.simulate(p, qg, pulses, loop, axis, q0, v0, u0)
             return s["q"][BORDER:] - qm, s["force"][BORDER:] - F
 
+        self._raw_fn = raw
         self._raw = jax.jit(raw)
+        self._primal = jax.jit(lambda z, w: self.residual(z, forward=False, args=w))
+        self._jac = jax.jit(jax.jacfwd(lambda z, w: self.residual(z, args=w)))
 
-        def res(z, sq, sf):
-            eq, ef = raw(z)
-            return jnp.concatenate([eq / sq, ef / sf])
+    @property
+    def weights(self):
+        """Channel weights ``(1/s_q, 1/s_F)`` of the current scales."""
+        import jax.numpy as jnp
 
-        self._res = jax.jit(res)
-        self._jac = jax.jit(jax.jacfwd(res))
+        if self.scales is None:
+            raise ValueError("OutputError: no channel scales yet; call set_scales(z) first")
+        return jnp.asarray([1.0 / self.scales[0], 1.0 / self.scales[1]])
 
     def set_scales(self, z):
+        """Channel scales from the rms residuals of the model at ``z``."""
         eq, ef = self._raw(z)
         self.scales = (float(np.sqrt(np.mean(np.asarray(eq) ** 2))),
                        float(np.sqrt(np.mean(np.asarray(ef) ** 2))))
         return self.scales
 
+    def residual(self, z, *, forward: bool = True, scale=1.0, args=None):
+        """Weighted residuals times ``scale`` (traceable); ``args``: channel weights, default
+        :attr:`weights`. The closed loop is a ``lax.scan``, differentiable in both modes, so
+        ``forward`` changes nothing. A non-finite simulation gives
+        :data:`identification.solve.BIG_RESIDUAL` everywhere (LM rejects the step)."""
+        import jax.numpy as jnp
+
+        from identification.solve import BIG_RESIDUAL
+
+        w = self.weights if args is None else args
+        eq, ef = self._raw_fn(z)
+        r = jnp.concatenate([eq * w[0], ef * w[1]]) * scale
+        return jnp.where(jnp.all(jnp.isfinite(r)), r, BIG_RESIDUAL)
+
+    def primal_residual(self, z, args=None):
+        """Weighted residuals (jitted)."""
+        import jax.numpy as jnp
+
+        return self._primal(jnp.asarray(z), self.weights if args is None else args)
+
     def residuals(self, z):
-        return np.asarray(self._res(z, *self.scales))
+        """Weighted residuals at the current scales (numpy)."""
+        return np.asarray(self.primal_residual(z))
 
     def jacobian(self, z):
-        return np.asarray(self._jac(z, *self.scales))
+        """∂r/∂z at the current scales, by forward mode (jitted, numpy)."""
+        import jax.numpy as jnp
+
+        return np.asarray(self._jac(jnp.asarray(z), self.weights))
 
     def physical(self, z) -> dict:
         from identification.parametrization import from_free
@@ -88,54 +128,30 @@ class OutputError:
         return {**self.fixed, **{k: float(v) for k, v in phys.items()}}
 
 
-def levenberg_marquardt(fun, jac, z0, max_iter=40, tol=1e-10, progress=None):
-    """Levenberg–Marquardt (Marquardt's diagonal scaling) on an exact Jacobian.
+def fit(prob: OutputError, z0, max_iter: int = 40, ftol: float | None = None, tag: str = "",
+        progress: bool = False, t0: float | None = None) -> tuple[np.ndarray, dict]:
+    """One fit of ``prob`` at its current channel scales from ``z0``, by
+    :func:`identification.solve.run` (one start, no prior).
 
-    Damping ``λ·diag(JᵀJ)`` from λ = 1e-3; a step is taken as soon as it lowers the cost
-    (λ/5, down to 1e-12), else λ×10 and retry, up to 12 tries per iteration. Stops when no
-    try lowers the cost, the relative cost decrease is below ``tol``, the largest step
-    component is below 1e-9, or after ``max_iter`` iterations.
-
-    Returns ``(z, r, J, info)`` at the solution, J being the Jacobian there (used for σ).
+    Returns ``(z, info)``; ``info``: ``iterations`` (loop steps, rejected ones included),
+    ``cost`` (½‖r‖² at ``z``), ``converged``, ``n_jev`` (the loop's evaluations of the
+    residual and its Jacobian together, one per step) and ``n_fev`` (those plus the residual
+    evaluation that sets the loop's scaling).
     """
-    z = np.asarray(z0, dtype=float).copy()
-    r = fun(z)
-    cost = 0.5 * float(r @ r)
-    lam = 1e-3
-    n_fev, n_jev = 1, 0
-    J = jac(z)
-    n_jev += 1
-    for it in range(max_iter):
-        g = J.T @ r
-        A = J.T @ J
-        d = np.diag(A).copy()
-        improved = False
-        for _ in range(12):
-            try:
-                step = -np.linalg.solve(A + lam * np.diag(d), g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            z_new = z + step
-            r_new = fun(z_new)
-            n_fev += 1
-            cost_new = 0.5 * float(r_new @ r_new)
-            if np.isfinite(cost_new) and cost_new < cost:
-                rel = (cost - cost_new) / cost
-                z, r, cost = z_new, r_new, cost_new
-                lam = max(lam / 5, 1e-12)
-                improved = True
-                break
-            lam *= 10
-        if progress:
-            progress(it, cost, lam)
-        if not improved:
-            break
-        J = jac(z)
-        n_jev += 1
-        if rel < tol or np.max(np.abs(step)) < 1e-9:
-            break
-    return z, r, J, {"iterations": it + 1, "cost": cost, "n_fev": n_fev, "n_jev": n_jev}
+    from identification import solve
+
+    t0 = time.perf_counter() if t0 is None else t0
+
+    def callback(it, Z, loss):
+        log(f"{tag} LM step {it}: cost {float(loss[0]):.6g}  ({time.perf_counter() - t0:.1f} s)")
+
+    run = solve.run(prob, np.asarray(z0, float)[None, :], optimizer="lm", max_iter=max_iter,
+                    rtol=1e-6, atol=1e-8, lr=0.0, checkpoint=None, resume=False,
+                    progress=progress, callback=callback, fingerprint="emps", prior_sigma=0,
+                    residual_args=prob.weights, ftol=ftol)
+    it = int(run["iterations"])
+    return run["Z"][0], {"iterations": it, "cost": float(run["loss"][0]),
+                         "converged": bool(run["done_at"][0] >= 0), "n_fev": it + 1, "n_jev": it}
 
 
 def gauss_newton_cov(J, r):
@@ -173,8 +189,20 @@ def separability(J, names, threshold=0.95) -> dict:
     }
 
 
-def identify(data: EmpsData, axis, start: dict, fixed=None, max_iter=40, tag=""):
-    """Output-error identification of ``axis`` on ``data`` from physical ``start`` values."""
+def identify(data: EmpsData, axis, start: dict, fixed=None, max_iter=40, tag="",
+             ftol: float | None = None):
+    """Output-error identification of ``axis`` on ``data`` from physical ``start`` values.
+
+    Two fits by :func:`fit` (``max_iter`` loop steps each): channel scales from the start,
+    then re-balanced at the first solution (the maximum-likelihood weights are the residual
+    levels of the fitted model, not of the start) and fitted again. σ: Gauss–Newton
+    (:func:`gauss_newton_cov`) on the Jacobian at the solution.
+
+    Returns ``parameters`` (``value``, ``std``; fixed ones with ``fixed``), ``info``
+    (``iterations``, ``n_fev``, ``n_jev`` summed over both fits as :func:`fit` counts
+    them, ``cost`` and ``converged`` of the second, ``wall_s``, ``scales``),
+    ``separability``, ``z``, ``names`` and ``problem``.
+    """
     from identification.parametrization import dphys_dfree, to_free
     from robotau_jax.emps_axis import FRACTION, SIGNED
 
@@ -183,17 +211,14 @@ def identify(data: EmpsData, axis, start: dict, fixed=None, max_iter=40, tag="")
     z0 = np.asarray(to_free(names, start, signed=SIGNED, fraction=FRACTION))
     t0 = time.perf_counter()
     prob.set_scales(z0)
-
-    def progress(it, cost, lam):
-        log(f"{tag} LM iter {it + 1}: cost {cost:.6g}  λ {lam:.1e}  ({time.perf_counter() - t0:.1f} s)")
-
-    z, r, J, info = levenberg_marquardt(prob.residuals, prob.jacobian, z0, max_iter, progress=progress)
-    # re-balance the two channels at the solution and polish (the ML weights are the
-    # residual levels of the fitted model, not of the start)
+    z, info1 = fit(prob, z0, max_iter, ftol=ftol, tag=tag, t0=t0)
     prob.set_scales(z)
-    z, r, J, info2 = levenberg_marquardt(prob.residuals, prob.jacobian, z, max_iter, progress=progress)
-    info = {"iterations": info["iterations"] + info2["iterations"], "cost": info2["cost"],
-            "n_fev": info["n_fev"] + info2["n_fev"], "n_jev": info["n_jev"] + info2["n_jev"],
+    z, info2 = fit(prob, z, max_iter, ftol=ftol, tag=tag, t0=t0)
+    r = prob.residuals(z)
+    J = prob.jacobian(z)
+    info = {"iterations": info1["iterations"] + info2["iterations"], "cost": 0.5 * float(r @ r),
+            "converged": info2["converged"],
+            "n_fev": info1["n_fev"] + info2["n_fev"], "n_jev": info1["n_jev"] + info2["n_jev"],
             "wall_s": time.perf_counter() - t0, "scales": prob.scales}
     cov = gauss_newton_cov(J, r)
     dz = np.asarray(dphys_dfree(names, z, signed=SIGNED, fraction=FRACTION))
@@ -234,5 +259,5 @@ def scipy_comparison(prob: OutputError, z0, ours_wall_s: float, max_nfev=400) ->
     }
 
 
-__all__ = ["OutputError", "gauss_newton_cov", "identify", "levenberg_marquardt",
-           "scipy_comparison", "separability"]
+__all__ = ["OutputError", "fit", "gauss_newton_cov", "identify", "scipy_comparison",
+           "separability"]

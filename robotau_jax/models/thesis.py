@@ -24,7 +24,7 @@ from jaxtyping import Array, Float
 
 from .. import motor
 from ..params import Params
-from ..layout import LINK, N_Q
+from ..layout import N_Q
 
 
 class Thesis(eqx.Module):
