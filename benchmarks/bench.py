@@ -57,6 +57,7 @@ import numpy as np  # noqa: E402
 from jax.sharding import PartitionSpec  # noqa: E402
 
 from identification import sweep as S  # noqa: E402
+from identification.progress import log, show_log_messages  # noqa: E402
 from numpy_model import ATOL, RTOL, rhs_check, scipy_solve  # noqa: E402
 from robotau_jax.equilibrium import static_equilibrium  # noqa: E402
 from robotau_jax.models import LINK, Lagrange  # noqa: E402
@@ -521,9 +522,7 @@ def _bench(args) -> int:
     if args.scipy_subset < 1:
         raise ValueError("--scipy-subset must be at least 1")
 
-    def log(s):
-        print(f"{PROG}: {s}", file=sys.stderr, flush=True)
-
+    show_log_messages()
     res = run(args.batch, scipy_subset=args.scipy_subset, seed=args.seed, log=log,
               member_vmap=args.member_vmap)
     if args.doc:

@@ -36,6 +36,7 @@ jax.config.update("jax_enable_x64", True)
 
 from identification import identify as idf  # noqa: E402
 from identification import solve  # noqa: E402
+from identification.progress import log, show_log_messages  # noqa: E402
 from identification.recording import load_recording, save_recording  # noqa: E402
 from identification.synthesis import RecordOptions, synthesize  # noqa: E402
 from robotau_jax.params import load_params  # noqa: E402
@@ -43,11 +44,10 @@ from robotau_jax.params import load_params  # noqa: E402
 TRUTH = ROOT / "data" / "robotau_synthetic_01_true_params.json"
 
 
-def log(msg):
-    print(msg, file=sys.stderr, flush=True)
 
 
 def main(argv=None):
+    show_log_messages()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--starts", type=int, default=20)
     ap.add_argument("--seed", type=int, default=2027, help="recording seed (not used in development)")

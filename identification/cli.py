@@ -28,6 +28,46 @@ class CLIError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
 
 
+class _UsageError(Exception):
+    """argparse's complaint about the command line, raised instead of exiting."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser that raises on a usage error (so that ``--json`` still gets its one
+    JSON object) instead of printing and exiting."""
+
+    def error(self, message):
+        raise _UsageError(message, self.format_usage().strip())
+
+
+# Options that name files: every output must differ from every other output and every input
+# (checked for every command before it starts, :func:`identification.io.check_outputs`).
+OUTPUT_OPTIONS = ("out",)
+FIGURE_OPTIONS = ("plot",)
+INPUT_OPTIONS = ("recording", "input", "params", "init", "gains")
+FIGURE_COMMANDS = ("figure22", "workspace")          # whose --out is a figure
+
+
+def _check_files(args) -> None:
+    from pathlib import Path
+
+    from identification.io import check_outputs
+
+    def given(names):
+        return [getattr(args, n) for n in names if getattr(args, n, None) not in (None, "")]
+
+    inputs = given(INPUT_OPTIONS)
+    # a recording's sidecar (same stem, .json) is an input too
+    inputs += [Path(q).with_suffix(".json") for q in given(("recording",)) if Path(q).name]
+    outputs = given(OUTPUT_OPTIONS) if args.command != "demo" else []    # demo: a folder
+    figures = given(FIGURE_OPTIONS) if args.command != "emps" else []     # emps: a folder
+    if args.command in FIGURE_COMMANDS:
+        figures, outputs = figures + outputs, []
+    if args.command == "record":                      # REC.csv and its sidecar REC.json
+        outputs += [Path(q).with_suffix(".json") for q in outputs]
+    check_outputs(outputs, inputs, figures=figures)
+
+
 def emit(args, obj: dict, text: str | None = None) -> None:
     """Print the result: exactly one JSON object with ``--json``, else readable text."""
     from identification.io import json_text
@@ -39,9 +79,9 @@ def emit(args, obj: dict, text: str | None = None) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parent = argparse.ArgumentParser(add_help=False)
+    parent = _Parser(add_help=False)
     parent.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="robotau",
         description="Differentiable simulation and identification of the ROBOTAU cylindrical arm.",
     )
@@ -54,17 +94,25 @@ def build_parser() -> argparse.ArgumentParser:
 def run_guarded(prog: str, func, args) -> int:
     """``func(args)`` with every user-facing error as one line on stderr (and, with ``--json``,
     one JSON object ``{"error": …}`` on stdout), exit status 2; Ctrl-C is status 130."""
+    as_json = getattr(args, "json", False)
     try:
         return int(func(args) or 0)
-    except (CLIError, ValueError, FileNotFoundError, RuntimeError) as e:
-        msg = str(e) or e.__class__.__name__
-        if getattr(args, "json", False):
-            print(json.dumps({"error": msg}))
-        print(f"{prog}: error: {msg}", file=sys.stderr)
+    except (CLIError, ValueError, RuntimeError, OSError) as e:
+        if isinstance(e, OSError) and e.filename is not None:
+            msg = f"{e.filename}: {e.strerror or e}"
+        else:
+            msg = str(e) or e.__class__.__name__
+        _error(prog, msg, as_json)
         return 2
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
+        _error(prog, "interrupted", as_json, label="")
         return 130
+
+
+def _error(prog: str, msg: str, as_json: bool, label: str = "error: ") -> None:
+    if as_json:
+        print(json.dumps({"error": msg}), flush=True)
+    print(f"{prog}: {label}{msg}", file=sys.stderr, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,8 +123,21 @@ def main(argv: list[str] | None = None) -> int:
     from identification.progress import show_log_messages
 
     show_log_messages()
-    args = build_parser().parse_args(argv)
-    return run_guarded(f"robotau {args.command}", args.func, args)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except _UsageError as e:
+        message, usage = e.args
+        if "--json" in argv:
+            print(json.dumps({"error": message}), flush=True)
+        print(f"{usage}\nrobotau: error: {message}", file=sys.stderr, flush=True)
+        return 2
+
+    def checked(a):
+        _check_files(a)
+        return a.func(a)
+
+    return run_guarded(f"robotau {args.command}", checked, args)
 
 
 if __name__ == "__main__":

@@ -146,14 +146,19 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     run = solve.run(prob, Z0, optimizer=optimizer, max_iter=max_iter, rtol=rtol, atol=atol, lr=lr,
                checkpoint=ck, resume=resume, progress=progress, callback=callback, fingerprint=fp)
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start)
-    if out is not None:
-        write_json(out, result)
-        if ck is not None and ck.exists():
-            ck.unlink()
+    if not result["fit"]["simulation_ok"]:
+        raise RuntimeError(
+            f"{rec.path}: the closed-loop simulation fails at the best estimate (non-finite state or "
+            "the solver's step limit); no result written. The starting values are probably far from "
+            "physical: try others (--init) or more starts")
     if plot is not None:
         sim, _ = prob.sim(run["Z"][result["best_start"]])
         plot_identification(plot, prob.rec.t, prob.signals, prob.meas, np.asarray(sim)[:, prob.idx],
                             run, result, prob.g0, title=f"identify {Path(prob.rec.path).name}")
+    if out is not None:                   # last: a result on disk means the whole run succeeded
+        write_json(out, result)
+        if ck is not None and ck.exists():
+            ck.unlink()
     return result
 
 
@@ -200,7 +205,7 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
         "correlation": {"names": prob.names, "matrix": np.round(st["corr"], 6).tolist()},
         "identifiable": ident,
         "unidentifiable": unid,
-        "singular_values": (st["s"] / st["s"][0]).tolist(),
+        "singular_values": (st["s"] / st["s"][0] if st["s"][0] > 0 else st["s"]).tolist(),
         "fit": {"rel_err_pct": relative_errors(sim, prob.meas, prob.signals),
                 "cost": _f(0.5 * float(r @ r)), "sigma_hat": math.sqrt(st["sigma2"]),
                 "simulation_ok": bool(ok)},

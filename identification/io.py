@@ -13,19 +13,57 @@ import io
 import json
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from robotau_jax._io import atomic_write_text
+from robotau_jax._io import atomic_replace, atomic_write_text
 
 PathLike = str | os.PathLike
 
 
 class DataError(ValueError):
     """Bad input data; the message names the file and what is wrong."""
+
+
+def read_text(path: PathLike, what: str = "file") -> str:
+    """The text of an input file (UTF-8, with or without a byte-order mark); every failure is
+    one :class:`DataError` naming the file: missing, a directory, unreadable, not UTF-8."""
+    path = Path(path)
+    if path.is_dir():
+        raise DataError(f"{path}: is a directory, not a {what}")
+    if not path.exists():
+        raise DataError(f"{path}: {what} not found")
+    try:
+        return path.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise DataError(f"{path}: not a UTF-8 text {what} (byte {e.start}: {e.reason})") from None
+    except OSError as e:
+        raise DataError(f"{path}: cannot read the {what} ({e.strerror or e})") from None
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a number in strict JSON")
+
+
+def _checked_int(text: str):
+    v = int(text)
+    if abs(v) > 1e300:
+        raise ValueError(f"the integer {text[:12]}... ({len(text)} digits) is beyond the range of a float")
+    return v
+
+
+def read_json(path: PathLike, what: str = "JSON file"):
+    """A strict JSON file (no NaN/Infinity tokens, no integer beyond a float's range);
+    errors name the file."""
+    text = read_text(path, what)
+    try:
+        return json.loads(text, parse_constant=_no_constant, parse_int=_checked_int)
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path}: not valid JSON ({e})") from None
+    except ValueError as e:
+        raise DataError(f"{path}: {e}") from None
 
 
 def read_table(path: str | os.PathLike, required: Sequence[str] = ("t",),
@@ -36,9 +74,7 @@ def read_table(path: str | os.PathLike, required: Sequence[str] = ("t",),
     (catches misspelt names, e.g. ``u_z`` for ``u_v``), listing the accepted ones.
     """
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: file not found")
-    text = path.read_text()
+    text = read_text(path, "CSV file")
     rows = list(csv.reader(io.StringIO(text)))
     rows = [r for r in rows if r and not r[0].lstrip().startswith("#")]
     if not rows:
@@ -99,20 +135,50 @@ def write_table(path: PathLike, columns: dict[str, np.ndarray], *,
     atomic_write_text(path, buf.getvalue())
 
 
-def check_outputs(outputs: Sequence[PathLike | None], inputs: Sequence[PathLike | None] = ()) -> None:
-    """The one overwrite guard: every output path differs from every other output and from
-    every input (after resolving symbolic links), and is not a directory."""
-    outs = [Path(o) for o in outputs if o is not None and str(o) != ""]
+def check_outputs(outputs: Sequence[PathLike | None], inputs: Sequence[PathLike | None] = (),
+                  *, figures: Sequence[PathLike | None] = ()) -> None:
+    """The one overwrite guard, run before any work: every output (``figures`` included) differs
+    from every other output and from every input (after resolving symbolic links), is not a
+    directory, can be created where it is to go, and a figure's suffix is a format matplotlib
+    writes."""
+    figs = [Path(o) for o in figures if o is not None and str(o) != ""]
+    outs = [Path(o) for o in outputs if o is not None and str(o) != ""] + figs
     resolved = [o.resolve() for o in outs]
     for k, (o, ro) in enumerate(zip(outs, resolved)):
         if ro in resolved[:k]:
             raise DataError(f"{o}: given as two different outputs of one command; output files must differ")
         if ro.is_dir():
             raise DataError(f"{o}: is a directory; give a file name")
+        _check_writable(o, ro)
+    for f in figs:
+        _check_figure_format(f)
     ins = [Path(q).resolve() for q in inputs if q is not None and str(q) != "" and Path(q).exists()]
     for o, ro in zip(outs, resolved):
         if ro in ins:
             raise DataError(f"{o}: refusing to overwrite an input file")
+
+
+def _check_writable(o: Path, ro: Path) -> None:
+    parent = ro.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise DataError(f"{o}: cannot be created: {parent} is a file, not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise DataError(f"{o}: cannot be created: the directory {parent} is not writable")
+    if ro.exists() and not os.access(ro, os.W_OK) and not os.access(ro.parent, os.W_OK):
+        raise DataError(f"{o}: cannot be replaced: it and its directory are read-only")
+
+
+FIGURE_FORMATS = ("png", "pdf", "svg", "eps", "ps", "jpg", "jpeg", "tif", "tiff", "webp", "pgf",
+                  "raw", "rgba", "svgz")
+
+
+def _check_figure_format(path: Path) -> None:
+    ext = path.suffix.lower().lstrip(".")
+    if ext not in FIGURE_FORMATS:
+        raise DataError(f"{path}: a figure needs a file suffix matplotlib writes "
+                        f"({', '.join('.' + e for e in FIGURE_FORMATS[:5])}, ...); got {path.suffix or 'none'!r}")
 
 
 def finite_or_none(o):
@@ -148,21 +214,23 @@ def write_json(path: PathLike, obj) -> None:
 
 def save_checkpoint(path: Path, **arrays) -> None:
     """NumPy arrays in one ``.npz``, atomically (a run interrupted while saving keeps the last)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
-    os.close(fd)
+    atomic_replace(path, lambda f: np.savez(f, **arrays), binary=True)
+
+
+def load_checkpoint(path: Path, required: Sequence[str] = ()) -> dict:
+    """The arrays of a checkpoint; an unreadable one (empty, truncated, corrupt, not ours, or
+    missing one of ``required``) is one :class:`DataError` saying how to go on."""
+    how = "delete it to start over, or run without --resume"
     try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def load_checkpoint(path: Path) -> dict:
-    with np.load(path, allow_pickle=False) as f:
-        return {k: f[k] for k in f.files}
+        with np.load(path, allow_pickle=False) as f:
+            out = {k: f[k] for k in f.files}
+    except Exception:   # zipfile, zlib, EOF, pickle, OS: all mean "cannot be read back"
+        raise DataError(f"{path}: the checkpoint is unreadable (empty, truncated, corrupt or not "
+                        f"written by robotau); {how}") from None
+    missing = [k for k in required if k not in out]
+    if missing:
+        raise DataError(f"{path}: the checkpoint is incomplete (no {missing}); {how}")
+    return out
 
 
 CSV_COLUMNS = ("t",) + tuple(
@@ -185,17 +253,9 @@ def write_trajectory_csv(samples, path) -> None:
 
 def atomic_savefig(fig, path: str | os.PathLike, **kw) -> None:
     """Save a matplotlib figure atomically (same directory, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, **{"dpi": 120, "bbox_inches": "tight", **kw})
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    fmt = Path(path).suffix.lower().lstrip(".") or "png"
+    atomic_replace(path, lambda f: fig.savefig(f, **{"dpi": 120, "bbox_inches": "tight",
+                                                    "format": fmt, **kw}), binary=True)
 
 
 def pyplot():

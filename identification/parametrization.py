@@ -97,6 +97,11 @@ def group_initial_values(p0: Params, groups: Sequence[Sequence[str]]) -> np.ndar
 
 def start_points(P: int, n_starts: int, spread: float, seed: int) -> np.ndarray:
     """Start 0 is the initial guess; the others are log-uniform within a factor ``spread``."""
+    if not (math.isfinite(spread) and spread >= 1):
+        raise ValueError(f"start points: the spread is a factor >= 1 (starts within ×[1/spread, "
+                         f"spread]); got {spread}")
+    if n_starts < 1:
+        raise ValueError(f"start points: at least one start; got {n_starts}")
     rng = np.random.default_rng(seed)
     Z = rng.uniform(-math.log(spread), math.log(spread), size=(n_starts, P))
     Z[0] = 0.0

@@ -39,7 +39,6 @@ by an amount that depends on the unknown stiffnesses).
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -47,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import DataError, check_outputs, read_table, write_json, write_table
+from .io import DataError, check_outputs, read_json, read_table, write_json, write_table
 
 FORMAT = "robotau-recording/1"
 U_COLS = ("u_b", "u_h", "u_v")
@@ -156,11 +155,8 @@ def load_recording(path: str | os.PathLike, *, require_sidecar: bool = True) -> 
 
     side = sidecar_path(path)
     meta: dict = {}
-    if side.is_file():
-        try:
-            meta = json.loads(side.read_text())
-        except json.JSONDecodeError as e:
-            raise DataError(f"{side}: sidecar is not valid JSON ({e})") from None
+    if side.exists():
+        meta = read_json(side, "sidecar")
         if not isinstance(meta, dict):
             raise DataError(f"{side}: sidecar must be a JSON object")
         _check_sidecar(path, side, cols, meta)
@@ -178,6 +174,10 @@ def load_recording(path: str | os.PathLike, *, require_sidecar: bool = True) -> 
     return rec
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _check_sidecar(path: Path, side: Path, cols: dict, meta: dict) -> None:
     t = cols["t"]
     fmt = meta.get("format", FORMAT)
@@ -186,14 +186,19 @@ def _check_sidecar(path: Path, side: Path, cols: dict, meta: dict) -> None:
     if "sample_rate_hz" not in meta:
         raise DataError(f"{side}: sidecar lacks 'sample_rate_hz'")
     fs = meta["sample_rate_hz"]
-    if not isinstance(fs, (int, float)) or isinstance(fs, bool) or not fs > 0:
+    if not _is_number(fs) or not fs > 0:
         raise DataError(f"{side}: 'sample_rate_hz' must be a positive number; got {fs!r}")
     if t.size >= 2:
         fs_csv = 1.0 / float(np.median(np.diff(t)))
         if abs(fs_csv - fs) > 1e-3 * fs:
             raise DataError(f"{side}: sidecar says {fs:g} Hz but the CSV {path.name} is sampled at "
                             f"{fs_csv:.6g} Hz; the sidecar disagrees with the CSV")
-    if "n_samples" in meta and int(meta["n_samples"]) != t.size:
+    if "n_samples" in meta and (not isinstance(meta["n_samples"], int) or isinstance(meta["n_samples"], bool)):
+        raise DataError(f"{side}: 'n_samples' must be an integer; got {meta['n_samples']!r}")
+    if "columns" in meta and (not isinstance(meta["columns"], list)
+                              or not all(isinstance(c, str) for c in meta["columns"])):
+        raise DataError(f"{side}: 'columns' must be a list of column names; got {meta['columns']!r}")
+    if "n_samples" in meta and meta["n_samples"] != t.size:
         raise DataError(f"{side}: sidecar says n_samples = {meta['n_samples']} but {path.name} has "
                         f"{t.size} rows; the sidecar disagrees with the CSV")
     if "columns" in meta and list(meta["columns"]) != list(cols):
@@ -209,10 +214,10 @@ def _check_sidecar(path: Path, side: Path, cols: dict, meta: dict) -> None:
         if k not in cols:
             raise DataError(f"{side}: encoder_resolution names {k!r} but {path.name} has no such "
                             "column; the sidecar disagrees with the CSV")
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
+        if not _is_number(v) or not v > 0:
             raise DataError(f"{side}: encoder_resolution[{k!r}] must be a positive number; got {v!r}")
     noise = meta.get("voltage_noise_std", 0.0)
-    if not isinstance(noise, (int, float)) or isinstance(noise, bool) or noise < 0:
+    if not _is_number(noise) or noise < 0:
         raise DataError(f"{side}: 'voltage_noise_std' must be a number >= 0; got {noise!r}")
     if "voltage_limit" in meta:
         lim = vec3(meta["voltage_limit"], "'voltage_limit'", str(side))

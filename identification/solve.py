@@ -22,8 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .io import load_checkpoint, save_checkpoint
-from .progress import progress_bar
+from .io import DataError, load_checkpoint, save_checkpoint
+from .progress import log, progress_bar
 
 BIG_RESIDUAL = 1e3           # residual of a failed solve, after scaling (LM rejects the step)
 DEFAULT_MAX_ITER = 150       # starts off by ×3 converged in 30–105 iterations (docs/identification.md)
@@ -32,6 +32,8 @@ STALL_ITERS = 6              # convergence: cost change over this many iteration
 FTOL = 0.5                   # ... below FTOL·σ̂²
 XTOL = 1e-6                  # largest log-parameter change over STALL_ITERS iterations that counts as stopped
 OPTAX_MIN_ITER = 50
+CHECKPOINT_KEYS = ("Z", "n_state", "iteration", "hist_loss", "hist_z", "done_at", "elapsed",
+                   "fingerprint")
 
 
 def _leaves(tree) -> list[np.ndarray]:
@@ -187,14 +189,26 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
     elapsed0 = 0.0
     resumed = False
     t0 = time.perf_counter()
+    if resume and (checkpoint is None or not checkpoint.is_file()):
+        log(f"no checkpoint {checkpoint} to resume from: starting from the beginning")
     if resume and checkpoint is not None and checkpoint.is_file():
-        ck = load_checkpoint(checkpoint)
+        ck = load_checkpoint(checkpoint, CHECKPOINT_KEYS)
         if str(ck["fingerprint"]) != fingerprint:
             raise ValueError(f"{checkpoint}: checkpoint belongs to a different run (recording, "
                              "parameters, options or starts differ); delete it or drop --resume")
         Z = jnp.asarray(ck["Z"])
+        if Z.shape != Z0.shape:
+            raise DataError(f"{checkpoint}: the checkpoint holds {Z.shape} start values, this run "
+                            f"{Z0.shape}; delete it to start over, or run without --resume")
         fresh = init_v(Z, args)
-        state = _restore(fresh, [ck[f"s{k}"] for k in range(int(ck["n_state"]))])
+        state_keys = [f"s{k}" for k in range(int(ck["n_state"]))]
+        if any(k not in ck for k in state_keys):
+            raise DataError(f"{checkpoint}: the checkpoint is incomplete (solver state); delete it "
+                            "to start over, or run without --resume")
+        try:
+            state = _restore(fresh, [ck[k] for k in state_keys])
+        except ValueError as e:
+            raise DataError(f"{checkpoint}: {e}; delete it to start over, or run without --resume") from None
         it0 = int(ck["iteration"])
         hist_loss = list(ck["hist_loss"])
         hist_z = list(ck["hist_z"])

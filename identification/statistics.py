@@ -42,6 +42,13 @@ def covariance(J: np.ndarray, r: np.ndarray) -> dict:
 
 def identifiability(names: Sequence[str], groups, stats: dict, rel_std_max: float = REL_STD_MAX,
                     p0: Params | None = None) -> tuple[list[str], list[dict]]:
+    """The groups the data determine (relative σ below ``rel_std_max``) and, for the others,
+    which combinations the data cannot tell apart and why."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return _identifiability(names, groups, stats, rel_std_max, p0)
+
+
+def _identifiability(names, groups, stats, rel_std_max, p0):
     s, Vt, std = stats["s"], stats["Vt"], stats["std"]
     sig = math.sqrt(stats["sigma2"])
     identifiable = [n for n, e in zip(names, std) if e < rel_std_max]

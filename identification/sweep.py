@@ -46,7 +46,7 @@ from robotau_jax.drive import motor_to_link_ratio
 from robotau_jax.equilibrium import hold_voltage, static_equilibrium
 from robotau_jax.inputs import ConstantInput, SampledInput, joint_index
 from robotau_jax.layout import LINK, MOTOR, N_Q, OPERATING_POINT
-from robotau_jax.params import PARAM_NAMES, Params
+from robotau_jax.params import PARAM_NAMES, Params, validate
 from robotau_jax.references import CosineReference, StepReference
 from robotau_jax.simulate import simulate
 
@@ -157,7 +157,7 @@ def stack_params(base: Params, values: Mapping[str, np.ndarray]) -> Params:
         raise ValueError(f"unknown parameter name(s) {unknown}")
     leaves = {n: np.broadcast_to(np.asarray(values.get(n, getattr(base, n)), float), (b,)).copy()
               for n in PARAM_NAMES}
-    return Params(**leaves)
+    return validate(Params(**leaves), "sweep")
 
 
 def take(batched: Params, idx) -> Params:

@@ -192,6 +192,36 @@ def initial_gains(kind: str, p: Params, prob: "StepProblem | None" = None) -> di
     raise ValueError(f"unknown controller {kind!r}; use pid|state|fsf|ctc")
 
 
+def gains_from_json(raw, template: dict, source: str) -> dict:
+    """Gains read from JSON (``robotau tune --out``'s result, or its ``gains`` object alone),
+    checked against ``template`` (the controller's own gains): the same names, each a finite
+    number or nested list of the template's shape."""
+    if isinstance(raw, dict) and isinstance(raw.get("gains"), dict):
+        raw = raw["gains"]
+    if not isinstance(raw, dict):
+        raise ValueError(f"{source}: expected a JSON object of gains {{name: value}} with the names "
+                         f"{sorted(template)}; got {type(raw).__name__}")
+    unknown = sorted(set(raw) - set(template))
+    missing = sorted(set(template) - set(raw))
+    if unknown or missing:
+        raise ValueError(f"{source}: gains must be exactly {sorted(template)}"
+                         + (f"; unknown {unknown}" if unknown else "")
+                         + (f"; missing {missing}" if missing else ""))
+    out = {}
+    for k, v in raw.items():
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{source}: gain {k!r} is not a number or a list of numbers") from None
+        want = np.shape(template[k])
+        if a.shape != want and a.shape != ():
+            raise ValueError(f"{source}: gain {k!r} has shape {list(a.shape)}, expected {list(want)}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{source}: gain {k!r} is not finite")
+        out[k] = jnp.broadcast_to(jnp.asarray(a), want)
+    return out
+
+
 def build_controller(kind: str, gains: dict, prob: StepProblem, y_op, ref=None):
     p = prob.p
     ref = prob.ref if ref is None else ref

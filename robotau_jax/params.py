@@ -238,8 +238,14 @@ def from_dict(values: Mapping[str, float], base: str | Params = "thesis_tables",
     bad = [k for k, v in values.items() if not isinstance(v, (int, float)) or isinstance(v, bool)]
     if bad:
         raise ValueError(f"{source}: parameter(s) {bad} must be numbers")
+    floats = {}
+    for k, v in values.items():
+        try:
+            floats[k] = float(v)
+        except OverflowError:
+            raise ValueError(f"{source}: parameter {k} is an integer beyond the range of a float") from None
     p = preset(base) if isinstance(base, str) else base
-    return validate(dataclasses.replace(p, **{k: float(v) for k, v in values.items()}), source)
+    return validate(dataclasses.replace(p, **floats), source)
 
 
 def load_params(path: str | os.PathLike, base: str | Params = "thesis_tables") -> Params:
@@ -249,17 +255,35 @@ def load_params(path: str | os.PathLike, base: str | Params = "thesis_tables") -
     output of ``robotau identify`` can be fed straight back as ``--params``.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: is a directory, not a parameter file")
     try:
-        raw = json.loads(path.read_text())
+        raw = json.loads(path.read_bytes().decode("utf-8-sig"), parse_constant=_reject_constant)
     except FileNotFoundError:
         raise ValueError(f"{path}: parameter file not found") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a UTF-8 text file") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from None
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: expected a JSON object {{name: value}}")
     if "parameters" in raw and isinstance(raw["parameters"], dict):
-        raw = {k: (v["value"] if isinstance(v, dict) else v) for k, v in raw["parameters"].items()}
+        flat = {}
+        for k, v in raw["parameters"].items():
+            if isinstance(v, dict):
+                if "value" not in v:
+                    raise ValueError(f"{path}: parameters.{k} is an object without a 'value' "
+                                     "(expected {name: number} or an identification result)")
+                v = v["value"]
+            flat[k] = v
+        raw = flat
     return from_dict(raw, base, source=str(path))
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not a number in strict JSON")
 
 
 def save_params(p: Params, path: str | os.PathLike) -> None:

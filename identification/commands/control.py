@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from identification.commands import options as O
+
 
 def register(subparsers, parent) -> None:
     sp = subparsers.add_parser(
@@ -12,7 +14,7 @@ def register(subparsers, parent) -> None:
         help="pole placement on the thesis's reduced vertical model (eqs. 93-98)")
     sp.add_argument("--joint", default="vertical", choices=["vertical"],
                     help="only the vertical link has a reduced model in the thesis")
-    sp.add_argument("--poles", type=float, nargs="+", default=[-3.1, -6.0, -31.0])
+    sp.add_argument("--poles", type=O.finite, nargs="+", default=[-3.1, -6.0, -31.0])
     sp.add_argument("--preset", default="thesis_appendix_g",
                     help="parameter preset (default: the Apêndice G numbers the thesis used)")
     sp.add_argument("--plot-dir", default=None,
@@ -29,17 +31,17 @@ def register(subparsers, parent) -> None:
                          "LQI-initialised; ctc: computed torque")
     st.add_argument("--model", default="lagrange", choices=["lagrange", "thesis"])
     st.add_argument("--preset", default="thesis_tables")
-    st.add_argument("--robust", type=int, default=0, metavar="N",
+    st.add_argument("--robust", type=O.nonnegative_int, default=0, metavar="N",
                     help="tune over N plants drawn with ±--spread on every stiffness, damping, inertia")
-    st.add_argument("--spread", type=float, default=0.3)
-    st.add_argument("--steps", type=int, default=40, help="Adam iterations")
-    st.add_argument("--lr", type=float, default=0.05, help="Adam learning rate (log-gains)")
-    st.add_argument("--clip", type=float, default=None,
+    st.add_argument("--spread", type=O.positive, default=0.3)
+    st.add_argument("--steps", type=O.count, default=40, help="Adam iterations")
+    st.add_argument("--lr", type=O.positive, default=0.05, help="Adam learning rate (log-gains)")
+    st.add_argument("--clip", type=O.positive, default=None,
                     help="clip the gradient's global norm before Adam (optax.clip_by_global_norm)")
     st.add_argument("--loss", default="ise", choices=["ise", "itae"])
-    st.add_argument("--step", type=float, nargs=3, default=None, metavar=("DTHETA", "DR", "DZ"),
+    st.add_argument("--step", type=O.finite, nargs=3, default=None, metavar=("DTHETA", "DR", "DZ"),
                     help="step sizes [rad, m, m] (default 0.02 rad, 1 mm, 1 mm)")
-    st.add_argument("--seed", type=int, default=0)
+    st.add_argument("--seed", type=O.integer, default=0)
     st.add_argument("--out", default=None, help="write the result JSON (gains included) here")
     st.set_defaults(func=cmd_tune)
 
@@ -158,24 +160,17 @@ def baseline_for(prob):
 
 # ---------------------------------------------------------------------------------------------
 def cmd_track(args):
-    import json
-
-    import jax.numpy as jnp
-
     from identification import evaluation as E
     from identification import tune as T
     from identification.cli import emit, CLIError
     from robotau_jax.params import preset
 
     p = preset()
+    gains = T.initial_gains(args.controller, p)
     if args.gains:
-        try:
-            raw = json.loads(Path(args.gains).read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise CLIError(f"--gains: cannot read {args.gains}: {e}") from None
-        gains = {k: jnp.asarray(v, float) for k, v in raw.get("gains", raw).items()}
-    else:
-        gains = T.initial_gains(args.controller, p)
+        from identification.io import read_json
+
+        gains = T.gains_from_json(read_json(args.gains, "gains file"), gains, str(args.gains))
     out = E.track(args.controller, gains, args.path, p)
     if isinstance(out, dict):
         raise CLIError("tracking simulation failed (solver error or divergence)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 from identification.cli import CLIError, emit
+from identification.commands import options as O
 
 LINK_COLS = ("theta", "r", "z")
 MOTOR_COLS = ("theta_mb", "theta_mh", "theta_mv")
@@ -19,8 +20,8 @@ def register(sub, parent):
     src.add_argument("--step", metavar="JOINT=VOLTS", help="a voltage step, e.g. vertical=10")
     s.add_argument("--hold", choices=("zoh", "linear"), default="zoh",
                    help="how sampled voltages are held between samples (default zoh, as a DAC)")
-    s.add_argument("--duration", type=float, help="seconds (default: the input file's span; 1 s for --step)")
-    s.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
+    s.add_argument("--duration", type=O.positive, help="seconds (default: the input file's span; 1 s for --step)")
+    s.add_argument("--rate", type=O.positive, default=1000.0, help="output sample rate [Hz] (default 1000)")
     s.add_argument("--start", metavar="THETA,R,Z", default="1.5707963267948966,0.5,0.5",
                    help="initial link positions [rad, m, m], at rest, belts unstretched")
     s.add_argument("--out", required=True, metavar="F.csv")
@@ -40,7 +41,7 @@ def register(sub, parent):
     s = sub.add_parser("figure22", parents=[parent],
                        help="the thesis's open-loop vertical response (Figura 22)")
     s.add_argument("--out", required=True, metavar="F.png")
-    s.add_argument("--duration", type=float, default=2.0)
+    s.add_argument("--duration", type=O.positive, default=2.0)
     s.set_defaults(func=run_figure22)
 
 
@@ -67,12 +68,14 @@ def load_model_and_params(args):
 
 
 def _parse_floats(text, n, what):
+    import math
+
     try:
         vals = [float(v) for v in text.split(",")]
     except ValueError:
         raise CLIError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
-    if len(vals) != n:
-        raise CLIError(f"{what}: expected {n} comma-separated numbers, got {text!r}")
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise CLIError(f"{what}: expected {n} finite comma-separated numbers, got {text!r}")
     return vals
 
 
@@ -96,11 +99,10 @@ def run_simulate(args):
         duration = args.duration if args.duration is not None else float(t_in[-1] - t_in[0])
         protect = [args.input]
     else:
-        joint, _, volts = args.step.partition("=")
         try:
-            volts = float(volts)
-        except ValueError:
-            raise CLIError(f"--step: expected JOINT=VOLTS, e.g. vertical=10, got {args.step!r}") from None
+            joint, volts = O.joint_value(args.step)
+        except ValueError as e:
+            raise CLIError(f"--step: {e}") from None
         inp = step_input(joint, volts)
         duration = args.duration if args.duration is not None else 1.0
         protect = []
@@ -138,7 +140,9 @@ def run_simulate(args):
 def _operating_point(text):
     import math
 
-    at = {"theta": math.pi / 2, "r": 0.5, "z": 0.5}
+    from robotau_jax.layout import OPERATING_POINT
+
+    at = dict(zip(("theta", "r", "z"), OPERATING_POINT))
     for item in filter(None, text.split(",")):
         k, _, v = item.partition("=")
         if k.strip() not in at:
@@ -147,6 +151,8 @@ def _operating_point(text):
             at[k.strip()] = float(v)
         except ValueError:
             raise CLIError(f"--at: {item!r} is not NAME=NUMBER") from None
+        if not math.isfinite(at[k.strip()]):
+            raise CLIError(f"--at: {item!r}: the value must be finite")
     return at
 
 

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from identification.cli import CLIError, emit
+from identification.commands import options as O
 
 
 def register(subparsers, parent):
@@ -19,11 +19,11 @@ def register(subparsers, parent):
     p.add_argument("--params", required=True, help="true parameters, JSON {name: value} over --preset")
     p.add_argument("--preset", default="thesis_tables")
     p.add_argument("--out", required=True, help="REC.csv (the sidecar REC.json is written next to it)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=6.0, help="seconds (default 6)")
-    p.add_argument("--rate", type=float, default=200.0, help="sample rate [Hz] (default 200)")
-    p.add_argument("--candidates", type=int, default=6, help="random trajectories to choose from")
-    p.add_argument("--voltage-noise", type=float, default=0.05, help="std of the logged voltages [V]")
+    p.add_argument("--seed", type=O.integer, default=0)
+    p.add_argument("--duration", type=O.positive, default=6.0, help="seconds (default 6)")
+    p.add_argument("--rate", type=O.positive, default=200.0, help="sample rate [Hz] (default 200)")
+    p.add_argument("--candidates", type=O.nonnegative_int, default=6, help="random trajectories to choose from")
+    p.add_argument("--voltage-noise", type=O.nonnegative, default=0.05, help="std of the logged voltages [V]")
     p.set_defaults(func=cmd_record)
 
     p = subparsers.add_parser(
@@ -43,13 +43,13 @@ def register(subparsers, parent):
     p.add_argument("--out", required=True, help="RESULT.json (written atomically)")
     p.add_argument("--plot", default=None, help="FIG.png: measured vs simulated, residuals, convergence, correlation")
     p.add_argument("--resume", action="store_true", help="continue from RESULT.json.ckpt.npz")
-    p.add_argument("--starts", type=int, default=4, help="multi-start: starts perturbed from the guess")
-    p.add_argument("--spread", type=float, default=1.5, help="perturbation factor of the extra starts")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--starts", type=O.count, default=4, help="multi-start: starts perturbed from the guess")
+    p.add_argument("--spread", type=O.factor, default=1.5, help="perturbation factor of the extra starts")
+    p.add_argument("--seed", type=O.integer, default=0)
     p.add_argument("--optimizer", choices=("lm", "optax"), default="lm")
-    p.add_argument("--max-iter", type=int, default=None,
+    p.add_argument("--max-iter", type=O.count, default=None,
                    help="iteration cap (default: identify.DEFAULT_MAX_ITER)")
-    p.add_argument("--lr", type=float, default=0.05, help="optax learning rate (log space)")
+    p.add_argument("--lr", type=O.positive, default=0.05, help="optax learning rate (log space)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_identify)
 
@@ -64,31 +64,21 @@ def register(subparsers, parent):
     p.set_defaults(func=cmd_validate)
 
 
-def _check_out(out: str, inputs) -> None:
-    from identification.io import check_outputs
-
-    check_outputs([out], inputs)
-
-
 def cmd_record(args):
     from robotau_jax.params import load_params
 
-    from identification.recording import save_recording, sidecar_path
+    from identification.progress import log
+    from identification.recording import save_recording
     from identification.synthesis import RecordOptions, synthesize
 
-    _check_out(args.out, [args.params])
     if Path(args.out).suffix.lower() != ".csv":
         raise CLIError(f"--out {args.out}: expected a .csv path (the sidecar gets the same stem, .json)")
-    _check_out(str(sidecar_path(args.out)), [args.params])
-    if args.duration <= 0 or args.rate <= 0:
-        raise CLIError("--duration and --rate must be positive")
     p = load_params(args.params, base=args.preset)
     opts = RecordOptions(duration=args.duration, sample_rate=args.rate, candidates=args.candidates,
                          voltage_noise_std=args.voltage_noise,
                          extra={"true_params": str(args.params)})
-    quiet = getattr(args, "json", False)
     cols, meta = synthesize(p, seed=args.seed, opts=opts,
-                            progress=None if quiet else (lambda e: print(f"record: candidate {e}", file=sys.stderr)))
+                            progress=lambda e: log(f"record: candidate {e}"))
     csv, side = save_recording(args.out, cols, meta, protect=[args.params])
     sel = meta["excitation"]["selected"]
     obj = {"recording": str(csv), "sidecar": str(side), "n_samples": int(len(cols["t"])),
@@ -103,11 +93,6 @@ def cmd_record(args):
 def cmd_identify(args):
     from identification.identify import identify
 
-    _check_out(args.out, [args.recording, args.init, str(Path(args.recording).with_suffix(".json"))])
-    if args.plot:
-        _check_out(args.plot, [args.recording, args.init])
-    if args.starts < 1 or (args.max_iter is not None and args.max_iter < 1):
-        raise CLIError("--starts and --max-iter must be at least 1")
     cap = {} if args.max_iter is None else {"max_iter": args.max_iter}
     res = identify(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
                    model=args.model, out=args.out, plot=args.plot, resume=args.resume,
@@ -130,8 +115,6 @@ def cmd_identify(args):
 def cmd_validate(args):
     from identification.identify import validate
 
-    if args.plot:
-        _check_out(args.plot, [args.recording, args.params])
     res = validate(args.recording, args.params, preset_name=args.preset, model=args.model, plot=args.plot)
     emit(args, res, "relative error % (100·‖ŷ−y‖/‖y−ȳ‖): " +
          ", ".join(f"{k} {v:.3g}" for k, v in res["rel_err_pct"].items()))

@@ -11,6 +11,7 @@ import math
 import numpy as np
 
 from identification.cli import CLIError, emit
+from identification.commands import options as O
 
 
 def _params(args):
@@ -32,7 +33,7 @@ def _theta_centre(p) -> float:
 
 
 def _add_common(sp, *, params: bool = True) -> None:
-    sp.add_argument("--offset", type=float, metavar="D",
+    sp.add_argument("--offset", type=O.nonnegative, metavar="D",
                     help="offset D of the vertical positioner [m] (default: from the parameters, 0.135)")
     if params:
         sp.add_argument("--params", metavar="FILE",
@@ -173,9 +174,9 @@ def register(subparsers, parent) -> None:
         "fk", parents=[parent], help="forward kinematics: joints (θ r z) → position (x y z)",
         description="Position of the end effector (eqs. 7-8): x = r cosθ − D sinθ, "
                     "y = D cosθ + r sinθ, z = z. Inputs in rad and m, output in m.")
-    sp.add_argument("theta", type=float, help="base angle θ [rad]")
-    sp.add_argument("r", type=float, help="radial stroke r [m]")
-    sp.add_argument("z", type=float, help="height z [m]")
+    sp.add_argument("theta", type=O.finite, help="base angle θ [rad]")
+    sp.add_argument("r", type=O.finite, help="radial stroke r [m]")
+    sp.add_argument("z", type=O.finite, help="height z [m]")
     _add_common(sp, params=False)
     sp.set_defaults(func=_fk)
 
@@ -185,9 +186,9 @@ def register(subparsers, parent) -> None:
                     "r = √(ρ² − D²), z = z for the r > 0 branch. θ is reported in the 2π window "
                     "centred on the joint range. An unreachable point (ρ < D) is not an error: "
                     "reachable is false and the joint values are null.")
-    sp.add_argument("x", type=float, help="x [m]")
-    sp.add_argument("y", type=float, help="y [m]")
-    sp.add_argument("z", type=float, help="z [m]")
+    sp.add_argument("x", type=O.finite, help="x [m]")
+    sp.add_argument("y", type=O.finite, help="y [m]")
+    sp.add_argument("z", type=O.finite, help="z [m]")
     sp.add_argument("--branch", type=int, choices=(1, -1), default=1,
                     help="+1: r > 0 (default); -1: the r < 0 pose")
     _add_common(sp)
@@ -210,20 +211,20 @@ def register(subparsers, parent) -> None:
                     "16 s. Writes a CSV with t, x, y, z, theta, r, z_joint, the same with a d "
                     "prefix (velocities) and a dd prefix (accelerations), SI units.")
     sp.add_argument("kind", choices=("line", "arc"))
-    sp.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"),
+    sp.add_argument("--start", type=O.finite, nargs=3, metavar=("X", "Y", "Z"),
                     help="start point [m] (default: the thesis's)")
-    sp.add_argument("--end", type=float, nargs=3, metavar=("X", "Y", "Z"),
+    sp.add_argument("--end", type=O.finite, nargs=3, metavar=("X", "Y", "Z"),
                     help="end point [m] (default: the thesis's)")
-    sp.add_argument("--duration", type=float, default=16.0, metavar="T",
+    sp.add_argument("--duration", type=O.positive, default=16.0, metavar="T",
                     help="duration tf [s] (default 16)")
-    sp.add_argument("--dt", type=float, default=0.01, help="sample spacing [s] (default 0.01)")
+    sp.add_argument("--dt", type=O.positive, default=0.01, help="sample spacing [s] (default 0.01)")
     blend = sp.add_mutually_exclusive_group()
-    blend.add_argument("--blend", type=float, metavar="TB",
+    blend.add_argument("--blend", type=O.positive, metavar="TB",
                        help="blend time tb [s], 0 < tb <= T/2 (default T/4, eq. 27)")
-    blend.add_argument("--speed", type=float, metavar="V",
+    blend.add_argument("--speed", type=O.positive, metavar="V",
                        help="cruise speed along the path [m/s] (the x speed with --param x); "
                             "needs constraint (26): length/V < T <= 2·length/V")
-    sp.add_argument("--centre", type=float, nargs=2, metavar=("CX", "CY"),
+    sp.add_argument("--centre", type=O.finite, nargs=2, metavar=("CX", "CY"),
                     help="arc: the vertical axis the arc turns about [m] (default 0 0, the base)")
     sp.add_argument("--param", choices=("x", "angle"),
                     help="arc: 'x' = LSPB in x, y from the circle, as Apêndice F (default); "

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 
 from identification.cli import CLIError, emit
+from identification.commands import options as O
 
 MODES = ("pid-track", "pid-step")
 
@@ -24,8 +25,8 @@ def register(subparsers, parent) -> None:
     p.add_argument("--param", action="append", default=[], metavar="NAME=LO:HI:N",
                    help="swept parameter (repeat for several)")
     p.add_argument("--log", action="store_true", help="log-spaced grid / log-uniform draws")
-    p.add_argument("--samples", type=int, metavar="N", help="N random draws instead of a grid")
-    p.add_argument("--seed", type=int, default=0, help="seed of --samples (default 0)")
+    p.add_argument("--samples", type=O.count, metavar="N", help="N random draws instead of a grid")
+    p.add_argument("--seed", type=O.integer, default=0, help="seed of --samples (default 0)")
     p.add_argument("--params", metavar="F.json", help="base parameters (default thesis_tables)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--input", metavar="F.csv",
@@ -41,28 +42,32 @@ def register(subparsers, parent) -> None:
     for g, default in (("kp", "1000,20000,20000"), ("ki", "500,5000,20000"), ("kd", "50,500,500")):
         p.add_argument(f"--{g}", default=default, metavar="B,H,V",
                        help=f"PID gains per joint, V/rad and V/m (default {default})")
-    p.add_argument("--t-final", type=float, metavar="S",
+    p.add_argument("--t-final", type=O.positive, metavar="S",
                    help="run length (default 16 s for pid-track, 2 s for steps; --input: its t)")
-    p.add_argument("--rate", type=float, default=1000.0, help="sample rate of the metrics [Hz]")
-    p.add_argument("--max-steps", type=int, default=50_000,
+    p.add_argument("--rate", type=O.positive, default=1000.0, help="sample rate of the metrics [Hz]")
+    p.add_argument("--max-steps", type=O.count, default=50_000,
                    help="solver step limit per member (a member hitting it is marked)")
-    p.add_argument("--chunk", type=int, default=64, help="members per compiled batch (memory bound)")
+    p.add_argument("--chunk", type=O.count, default=64, help="members per compiled batch (memory bound)")
     p.add_argument("--out", required=True, metavar="F.csv", help="output table")
     p.add_argument("--plot", metavar="F.png", help="heat map (two parameters) or metric plot")
     p.add_argument("--metric", help="metric to plot (default the first)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--coordinator", metavar="HOST:PORT",
                    help="multi-host: jax.distributed coordinator (with --num-processes/--process-id)")
-    p.add_argument("--num-processes", type=int)
-    p.add_argument("--process-id", type=int)
+    p.add_argument("--num-processes", type=O.count)
+    p.add_argument("--process-id", type=O.nonnegative_int)
     p.set_defaults(func=run_sweep)
 
 
 def _floats3(text: str, what: str) -> tuple[float, float, float]:
+    import math
+
     try:
         v = [float(s) for s in text.split(",")]
     except ValueError:
         raise CLIError(f"--{what} {text!r}: expected three numbers B,H,V") from None
+    if not all(math.isfinite(x) for x in v):
+        raise CLIError(f"--{what} {text!r}: the gains must be finite")
     if len(v) == 1:
         v = v * 3
     if len(v) != 3:
@@ -71,16 +76,10 @@ def _floats3(text: str, what: str) -> tuple[float, float, float]:
 
 
 def _joint_value(text: str, flag: str) -> tuple[str, float]:
-    from robotau_jax.inputs import joint_index
-
-    if "=" not in text:
-        raise CLIError(f"{flag} {text!r}: expected JOINT=VALUE (e.g. vertical=5)")
-    j, v = text.split("=", 1)
-    joint_index(j.strip())
     try:
-        return j.strip(), float(v)
-    except ValueError:
-        raise CLIError(f"{flag} {text!r}: {v!r} is not a number") from None
+        return O.joint_value(text)
+    except ValueError as e:
+        raise CLIError(f"{flag}: {e}") from None
 
 
 def _table(args):
@@ -116,7 +115,7 @@ def _member_fn(args, model):
             if missing:
                 print(f"robotau sweep: no measured {missing}: their rms_error is NaN", file=sys.stderr)
         return fn, "input"
-    t_final = args.t_final or (16.0 if args.controller == "pid-track" else 2.0)
+    t_final = args.t_final if args.t_final is not None else (16.0 if args.controller == "pid-track" else 2.0)
     if t_final <= 0:
         raise CLIError("--t-final must be positive")
     n = max(2, int(round(t_final * args.rate)) + 1)
@@ -151,6 +150,10 @@ def run_sweep(args) -> int:
     batched = S.stack_params(base, values)
     fn, kind = _member_fn(args, model)
     total = S.batch_size(values)
+    if args.plot and args.metric:       # known before the work: the member's outputs
+        names = [k for k in jax.eval_shape(fn, S.member(batched, 0)) if k not in ("ok", "num_steps")]
+        if args.metric not in names:
+            raise CLIError(f"--metric {args.metric!r}: not a metric of this sweep; one of {names}")
     main = jax.process_index() == 0
     progress = None if (args.no_progress or not main) else S.progress_bar("robotau sweep")
     res = S.evaluate(fn, batched, chunk_size=args.chunk, progress=progress)

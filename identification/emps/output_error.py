@@ -69,7 +69,24 @@ class OutputError:
             s = ea.simulate(p, qg, pulses, loop, axis, q0, v0, u0)
             return s["q"][BORDER:] - qm, s["force"][BORDER:] - F
 
-        self._raw_fn = raw
+        @jax.custom_jvp
+        def raw_dense(z):
+            return raw(z)
+
+        @raw_dense.defjvp
+        def raw_dense_jvp(primals, tangents):
+            # the whole Jacobian by forward mode, P tangents in one pass of the scan; the
+            # tangent map is then J·dz, so that a linearisation costs one Jacobian
+            (z,), (dz,) = primals, tangents
+
+            def both(zz):
+                out = raw(zz)
+                return out, out
+
+            (Jq, Jf), out = jax.jacfwd(both, has_aux=True)(z)
+            return out, (Jq @ dz, Jf @ dz)
+
+        self._raw_fn, self._raw_dense = raw, raw_dense
         self._raw = jax.jit(raw)
         self._primal = jax.jit(lambda z, w: self.residual(z, forward=False, args=w))
         self._jac = jax.jit(jax.jacfwd(lambda z, w: self.residual(z, args=w)))
@@ -92,15 +109,19 @@ class OutputError:
 
     def residual(self, z, *, forward: bool = True, scale=1.0, args=None):
         """Weighted residuals times ``scale`` (traceable); ``args``: channel weights, default
-        :attr:`weights`. The closed loop is a ``lax.scan``, differentiable in both modes, so
-        ``forward`` changes nothing. A non-finite simulation gives
+        :attr:`weights`. The closed loop is a ``lax.scan``, differentiable in both modes.
+        ``forward=True``: the residual's JVP is the dense forward-mode Jacobian (all P
+        tangents in one pass of the scan) applied to the tangent, so that
+        ``jax.linearize`` (what Levenberg–Marquardt calls) costs one Jacobian and every
+        product with J after it a matrix product; ``forward=False``: the plain scan (for
+        reverse mode). A non-finite simulation gives
         :data:`identification.solve.BIG_RESIDUAL` everywhere (LM rejects the step)."""
         import jax.numpy as jnp
 
         from identification.solve import BIG_RESIDUAL
 
         w = self.weights if args is None else args
-        eq, ef = self._raw_fn(z)
+        eq, ef = (self._raw_dense if forward else self._raw_fn)(z)
         r = jnp.concatenate([eq * w[0], ef * w[1]]) * scale
         return jnp.where(jnp.all(jnp.isfinite(r)), r, BIG_RESIDUAL)
 
