@@ -3,10 +3,11 @@
     python benchmarks/emps_bench.py [--data-dir DIR] [--out docs/emps.md]
 
 Runs the whole study of ``robotau emps`` (IDIM-LS, the published parameters in our closed
-loop, output-error fits of the rigid, asym, compliant and two_mass models), times our
-Levenberg–Marquardt on the exact forward-mode Jacobian against scipy ``least_squares`` with
-2-point finite differences on the same closed-loop problem, runs the checks and writes
-every number it measured into the markdown report.
+loop, output-error fits of the rigid, asym, compliant and two_mass models), times one
+output-error fit by the project's Levenberg–Marquardt loop (:func:`identification.solve.run`,
+exact forward-mode Jacobian) against scipy ``least_squares`` with 2-point finite differences
+on the same closed-loop problem, runs the checks and writes every number it measured into
+the markdown report.
 """
 
 from __future__ import annotations
@@ -43,20 +44,23 @@ def scipy_race(est):
     axis = Axis("asym")
     names = tuple(n for n in axis.names if n != "offset")
     z0 = np.asarray(to_free(names, start, signed=SIGNED, fraction=FRACTION))
-    # cold: a fresh problem, so that our time includes compiling residuals and Jacobian
+    # cold: a fresh problem, so that our time includes compiling the loop's iteration
     t0 = time.perf_counter()
     prob = E.OutputError(est, axis, names, {"offset": 0.0})
     prob.set_scales(z0)
-    z, r, J, info = E.levenberg_marquardt(prob.residuals, prob.jacobian, z0, 40)
+    z, r, J, info = E.fit(prob, z0, 40)
     ours_cold = time.perf_counter() - t0
     t0 = time.perf_counter()
-    z, r, J, info = E.levenberg_marquardt(prob.residuals, prob.jacobian, z0, 40)
+    z, r, J, info = E.fit(prob, z0, 40)
     ours_warm = time.perf_counter() - t0
     # scipy gets the already compiled residual: it pays only for its simulations
     sc = E.scipy_comparison(prob, z0, ours_warm)
     return {"ours_cold_s": ours_cold, "ours_warm_s": ours_warm, "ours_cost": info["cost"],
-            "ours_nfev": info["n_fev"], "ours_njev": info["n_jev"], **sc,
-            "ratio_vs_cold": sc["scipy_wall_s"] / ours_cold}
+            "ours_iterations": info["iterations"], "ours_nfev": info["n_fev"],
+            "ours_njev": info["n_jev"], "ours_converged": info["converged"], **sc,
+            "ratio_vs_cold": sc["scipy_wall_s"] / ours_cold,
+            "ours_over_scipy": ours_warm / sc["scipy_wall_s"],
+            "ours_cold_over_scipy": ours_cold / sc["scipy_wall_s"]}
 
 
 def fmt_e(e):
@@ -144,7 +148,8 @@ def main(argv=None):
         ps = ", ".join(f"{k} = {p['value']:.6g}" + (" (fixed)" if p.get("fixed") else f" ± {p['std']:.2g}")
                        for k, p in R["parameters"].items())
         f = R["fit"]
-        L.append(f"- **{name}** ({f['iterations']} LM iterations, {f['n_jev']} Jacobians, {f['wall_s']:.1f} s): {ps}")
+        cap = "" if f["converged"] else ", stopped by the step limit before the stop rule"
+        L.append(f"- **{name}** ({f['iterations']} LM iterations over both fits{cap}, {f['wall_s']:.1f} s): {ps}")
     L += ["", "## Acceleration: what limits it", "",
           f"The compliant model reaches {comp['validation']['acceleration']:.2f} % on the validation file with the "
           "benchmark's definition (raw model q̈ against the measured q̈), against 19.8 % published. "
@@ -173,12 +178,15 @@ def main(argv=None):
     L += ["", "## Wall time against scipy `least_squares` (finite differences)", "",
           "Same closed-loop output-error problem (asym model, 5 parameters, same start, same weights, "
           "jitted residual for both):", "",
-          f"- ours, Levenberg–Marquardt on the forward-mode Jacobian: {race['ours_cold_s']:.2f} s including "
-          f"compilation, {race['ours_warm_s']:.2f} s warm ({race['ours_nfev']} residuals, {race['ours_njev']} Jacobians), "
+          f"- ours, the Levenberg–Marquardt loop of `identification.solve` on the forward-mode Jacobian "
+          f"(one fit, stop tolerance `identification.emps.FIT_FTOL`): {race['ours_cold_s']:.2f} s including "
+          f"compilation, {race['ours_warm_s']:.2f} s warm ({race['ours_iterations']} iterations; {race['ours_njev']} "
+          f"evaluations of the residual with its Jacobian and {race['ours_nfev']} of the residual alone), "
           f"cost {race['ours_cost']:.6g};",
           f"- scipy `least_squares(method='lm', jac='2-point')`: {race['scipy_wall_s']:.2f} s, "
           f"{race['scipy_nfev']} residual evaluations, cost {race['scipy_cost']:.6g};",
-          f"- ratio scipy / ours: {race['ratio']:.2f} (warm), {race['ratio_vs_cold']:.2f} (ours cold).", "",
+          f"- wall time ours / scipy: {race['ours_over_scipy']:.2f} (warm), {race['ours_cold_over_scipy']:.2f} "
+          "(ours cold).", "",
           "## Checks", ""]
     for k, ok in floors.items():
         L.append(f"- {'PASS' if ok else 'FAIL'}: {k}")

@@ -46,7 +46,7 @@ from .parametrization import (group_initial_values, group_name, parse_estimate, 
                               start_points)
 from .plots import plot_identification, plot_signals
 from .recording import OUTPUTS, Recording, load_recording, noise_sigmas
-from .replay import SIM_ATOL, SIM_RTOL, closed_loop, loop_setup
+from .replay import SIM_ATOL, SIM_RTOL, closed_loop, closed_loop_fixed, loop_setup, substeps
 from .statistics import covariance, identifiability, relative_errors
 
 
@@ -54,17 +54,23 @@ class Problem:
     """Weighted output-error residuals of one recording as a function of log group values."""
 
     def __init__(self, rec: Recording, p0: Params, groups: Sequence[Sequence[str]], *,
-                 model: str = "lagrange", rtol: float = SIM_RTOL, atol: float = SIM_ATOL,
-                 max_steps: int = 100_000):
+                 model: str = "lagrange", rtol: float | None = None, atol: float | None = None,
+                 max_steps: int = 100_000, n_sub: int | None = None):
         self.rec = rec
         self.p0 = p0
         self.groups = [tuple(g) for g in groups]
         self.names = [group_name(g) for g in self.groups]
         self.model_name = model
         self.model = get_model(model)
-        self.rtol, self.atol = rtol, atol
+        # Tolerances given: the adaptive diffrax solve (the integrator of record) at them.
+        # None: the sample-aligned fixed-step replay, RK4 with ``n_sub`` steps per sample
+        # (default: as many as the fastest closed-loop mode needs, replay.substeps).
+        self.adaptive = rtol is not None or atol is not None
+        self.rtol = SIM_RTOL if rtol is None else rtol
+        self.atol = SIM_ATOL if atol is None else atol
         self.max_steps = max_steps
         self.setup = loop_setup(rec, p0)
+        self.n_sub = None if self.adaptive else (n_sub or substeps(self.model, p0, self.setup))
         self.signals = tuple(c for c in OUTPUTS if c in rec.columns)
         self.idx = np.array([OUTPUTS.index(c) for c in self.signals])
         self.sigma = noise_sigmas(rec.meta, self.signals)
@@ -100,12 +106,14 @@ class Problem:
         return self.g0 * np.exp(np.asarray(z))
 
     def simulate(self, z, *, forward: bool = False):
+        if not self.adaptive:
+            return closed_loop_fixed(self.model, self.params(z), self.setup, n_sub=self.n_sub)
         adj = diffrax.ForwardMode() if forward else None
         return closed_loop(self.model, self.params(z), self.setup, adjoint=adj,
                            rtol=self.rtol, atol=self.atol, max_steps=self.max_steps)
 
     def residual(self, z, *, forward: bool = True, scale=1.0):
-        """Weighted residuals times ``scale``; a failed solve gives :data:`solve.BIG_RESIDUAL` each."""
+        """Weighted residuals times ``scale``; a failed solve gives :data:`solve.BIG_RESIDUAL` (inf)."""
         y, ok = self.simulate(z, forward=forward)
         r = ((y[:, self.idx] - self._meas) * self._w).ravel() * scale
         return jnp.where(ok, r, solve.BIG_RESIDUAL)
@@ -113,7 +121,7 @@ class Problem:
     def fingerprint(self, extra=()) -> str:
         h = hashlib.sha256()
         h.update(self.rec.fingerprint().encode())
-        h.update(json.dumps([self.names, self.g0.tolist(), self.model_name, self.rtol, self.atol,
+        h.update(json.dumps([self.names, self.g0.tolist(), self.model_name, self.rtol, self.atol, self.n_sub,
                              list(extra)]).encode())
         h.update(json.dumps({k: float(v) for k, v in self.p0.to_dict().items()}).encode())
         return h.hexdigest()[:16]
@@ -123,7 +131,8 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
              preset_name: str = "thesis_tables", model: str = "lagrange", out: str | os.PathLike | None = None,
              plot: str | os.PathLike | None = None, resume: bool = False, n_starts: int = 4,
              spread: float = 1.5, seed: int = 0, optimizer: str = "lm", max_iter: int = solve.DEFAULT_MAX_ITER,
-             rtol: float = 1e-6, atol: float = 1e-8, sim_rtol: float = SIM_RTOL, sim_atol: float = SIM_ATOL,
+             rtol: float = 1e-6, atol: float = 1e-8, sim_rtol: float | None = None,
+             sim_atol: float | None = None,
              lr: float = 0.05, progress: bool = True, checkpoint: str | os.PathLike | None = None,
              callback: Callable | None = None) -> dict:
     """Identify ``estimate`` from the recording; write RESULT.json atomically; return it."""
@@ -152,8 +161,8 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
             "the solver's step limit); no result written. The starting values are probably far from "
             "physical: try others (--init) or more starts")
     if plot is not None:
-        sim, _ = prob.sim(run["Z"][result["best_start"]])
-        plot_identification(plot, prob.rec.t, prob.signals, prob.meas, np.asarray(sim)[:, prob.idx],
+        sim = best_fit(prob, run, result["best_start"])[0]
+        plot_identification(plot, prob.rec.t, prob.signals, prob.meas, sim,
                             run, result, prob.g0, title=f"identify {Path(prob.rec.path).name}")
     if out is not None:                   # last: a result on disk means the whole run succeeded
         write_json(out, result)
@@ -162,15 +171,28 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     return result
 
 
+def best_fit(prob: Problem, run: dict, k: int):
+    """Start ``k``'s simulated signals (n, signals), its noise-scaled residuals and their
+    Jacobian at its result: from the solver's last evaluation where it made one (LM), else by
+    a fresh simulation."""
+    if run.get("final") is not None:
+        r = run["final"]["r"][k] / run["scale"][k]
+        J = run["final"]["J"][k] / run["scale"][k]
+    else:
+        z = run["Z"][k]
+        r = np.asarray(prob.residual(jnp.asarray(z), forward=False))
+        J = prob.jacobian(z)
+    sim = prob.meas + r.reshape(prob.meas.shape) * prob.sigma
+    return sim, r, J
+
+
 def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start: float) -> dict:
     final = np.asarray(run["loss"], float)
     final = np.where(np.isfinite(final), final, np.inf)
     best = int(np.argmin(final))
     z = run["Z"][best]
-    J = prob.jacobian(z)
-    sim, ok = prob.sim(z)
-    sim = np.asarray(sim)[:, prob.idx]
-    r = ((sim - prob.meas) / prob.sigma).ravel()
+    sim, r, J = best_fit(prob, run, best)
+    ok = bool(np.all(np.isfinite(r)))
     st = covariance(J, r)
     ident, unid = identifiability(prob.names, prob.groups, st, p0=prob.p0)
     vals = prob.values(z)

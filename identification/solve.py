@@ -2,10 +2,11 @@ r"""The multi-start least-squares loop shared by every output-error fit.
 
 A *problem* is anything with ``P`` (parameters), ``m`` (data residuals), ``residual(z, *,
 forward, scale)`` (noise-scaled residuals; ``forward=True`` for forward-mode Jacobians) and
-``primal_residual(z)``, plus a ``_compiled`` dict where the compiled solver functions are cached.
+``primal_residual(z)``, plus a ``_compiled`` dict where the compiled solver functions are cached
+(with :func:`run`'s ``residual_args``, both residual methods also take ``args=``).
 
-Solver: optimistix Levenberg–Marquardt on the residuals and a weak prior (forward-mode
-Jacobian through diffrax with ``ForwardMode``), vmapped over several starts; optax (Adam on
+Solver: Levenberg–Marquardt (:mod:`identification.lm`: one jitted iteration, forward-mode
+Jacobian) on the residuals and a weak prior, vmapped over several starts; optax (Adam on
 ½‖r‖², reverse mode) as an option for large batches. The loop owns the stop rule
 (:func:`converged`), the progress bar and the checkpoints.
 """
@@ -20,12 +21,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
+from . import lm
 from .io import DataError, load_checkpoint, save_checkpoint
 from .progress import log, progress_bar
 
-BIG_RESIDUAL = 1e3           # residual of a failed solve, after scaling (LM rejects the step)
+BIG_RESIDUAL = float("inf")  # residual of a failed solve: LM rejects the step
 DEFAULT_MAX_ITER = 150       # starts off by ×3 converged in 30–105 iterations (docs/identification.md)
 PRIOR_SIGMA = 1.0            # weak log-normal prior on every group, centred at its initial guess
 STALL_ITERS = 6              # convergence: cost change over this many iterations ...
@@ -65,28 +66,19 @@ def compiled_solver(problem, optimizer: str, rtol: float, atol: float, lr: float
         if with_args:
             return problem.residual(z, forward=forward, scale=args[1], args=args[2])
         return problem.residual(z, forward=forward, scale=args[1])
-    P = problem.P
-    f_struct = jax.ShapeDtypeStruct((problem.m + P,), jnp.float64)
-    tags = frozenset()
     if optimizer == "lm":
-        solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-
         def fn(z, args):
             c, scale = args[0], args[1]
             r = residual(z, args, True)
-            return jnp.concatenate([r, w_prior * scale * (z - c)]), None
+            return jnp.concatenate([r, w_prior * scale * (z - c)])
 
         def init1(z, args):
-            return solver.init(fn, z, args, {}, f_struct, None, tags)
+            return lm.init(z)
 
         def step1(z, s, args):
-            z2, s2, _ = solver.step(fn, z, args, {}, s, tags)
-            # "done" here: this step was accepted (see the stall test in _run); also the size
-            # of the step LM will try next and how many it has rejected in a row
-            accepted = s2.num_steps_since_acceptance == 0
-            proposal = jnp.max(jnp.abs(s2.y_eval - z2))
-            return (z2, s2, accepted, 0.5 * jnp.sum(s2.f_info.residual[:problem.m] ** 2),
-                    proposal, s2.num_steps_since_acceptance)
+            z2, s2, accepted, r2, r, J = lm.step(fn, z, s, args)
+            return (z2, s2, accepted, 0.5 * jnp.sum(r2[:problem.m] ** 2), s2.step, s2.rejections,
+                    (r[:problem.m], J[:problem.m]))
     elif optimizer == "optax":
         import optax
 
@@ -105,7 +97,8 @@ def compiled_solver(problem, optimizer: str, rtol: float, atol: float, lr: float
             val, g = jax.value_and_grad(obj)(z, args)
             upd, ost = opt.update(g, ost, z)
             z2 = optax.apply_updates(z, upd)
-            return z2, (ost, val, val), jnp.asarray(True), val, jnp.asarray(jnp.inf), jnp.asarray(0)
+            return (z2, (ost, val, val), jnp.asarray(True), val, jnp.asarray(jnp.inf),
+                    jnp.asarray(0), None)
     else:
         raise ValueError(f"unknown optimizer {optimizer!r}; use 'lm' or 'optax'")
     out = (eqx.filter_jit(eqx.filter_vmap(init1)), eqx.filter_jit(eqx.filter_vmap(step1)))
@@ -160,19 +153,24 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
     ``residual_args``: a pytree of arrays the residuals depend on without being parameters
     (e.g. per-channel weights), passed as ``args=`` to ``problem.residual`` and
     ``problem.primal_residual``; traced, so that a new value does not recompile.
-    ``ftol``, ``xtol``: the stop rule's tolerances (:func:`converged`; default
-    :data:`FTOL`, :data:`XTOL`)."""
+    ``ftol``, ``xtol``: the stop rule's tolerances (:func:`converged`; default :data:`FTOL`,
+    :data:`XTOL`)."""
     n, P = Z0.shape
     prior_sigma = PRIOR_SIGMA if prior_sigma is None else prior_sigma
     C = jnp.zeros((n, P)) if prior_center is None else jnp.asarray(prior_center)
     w_prior = 0.0 if not prior_sigma else 1.0 / prior_sigma
 
-    # LM's damping starts at 1 (optimistix): scale each start's residuals so that ‖r(z₀)‖ = 1;
-    # a unit step in log space is then of the order of the first Gauss–Newton step.
     with_args = residual_args is not None
-    r0 = [np.asarray(problem.primal_residual(z, args=residual_args) if with_args
-                     else problem.primal_residual(z)) for z in Z0]
-    scale = jnp.asarray([1.0 / max(float(np.linalg.norm(r)), 1e-300) for r in r0])
+    if optimizer == "lm":
+        # LM's damping is relative to the curvature, so the residuals' scale cancels: no solve
+        # before the first iteration (which reports the starting cost).
+        r0, scale = None, jnp.ones(n)
+    else:
+        # Adam's step does not depend on the scale either, but its loss history reads better
+        # in units where ‖r(z₀)‖ = 1
+        r0 = [np.asarray(problem.primal_residual(z, args=residual_args) if with_args
+                         else problem.primal_residual(z)) for z in Z0]
+        scale = jnp.asarray([1.0 / max(float(np.linalg.norm(r)), 1e-300) for r in r0])
     init_v, step_v = compiled_solver(problem, optimizer, rtol, atol, lr, w_prior, with_args)
     args = (C, scale)
     if with_args:
@@ -217,14 +215,16 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
         resumed = True
     else:
         state = init_v(Z, args)
-        hist_loss = [np.array([0.5 * float(r @ r) for r in r0])]
+        hist_loss = [] if r0 is None else [np.array([0.5 * float(r @ r) for r in r0])]
         hist_z = [np.asarray(Z)]
     bar = progress_bar(max_iter, "identify", enabled=progress)
     bar.update(it0)
     it = it0
     try:
         while it < max_iter and not np.all(done_at >= 0):
-            Zn, state, done, loss, proposal, rejections = step_v(Z, state, args)
+            Zn, state, done, loss, proposal, rejections, at_z = step_v(Z, state, args)
+            if not hist_loss:                       # the starting cost, from the first step
+                hist_loss.append(0.5 * np.sum(np.asarray(at_z[0]) ** 2, axis=1))
             Z = Zn
             it += 1
             accepted = np.asarray(done)
@@ -247,6 +247,13 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
                 callback(it, np.asarray(Z), hist_loss[-1])
     finally:
         bar.close()
+    final = None
+    if optimizer == "lm":                           # residuals and Jacobian at the result
+        at_z = step_v(Z, state, args)[-1]
+        final = {"r": np.asarray(at_z[0]), "J": np.asarray(at_z[1])}
+    if not hist_loss:
+        hist_loss.append(0.5 * np.sum(final["r"] ** 2, axis=1))
     return {"Z": np.asarray(Z), "loss": hist_loss[-1], "hist_loss": np.asarray(hist_loss),
+            "final": final, "scale": np.asarray(scale),
             "hist_z": np.asarray(hist_z), "done_at": done_at, "iterations": it,
             "elapsed": elapsed0 + time.perf_counter() - t0, "resumed": resumed, "resumed_at": it0}

@@ -28,11 +28,13 @@ from .data import (BORDER, DECIMATE, FILTER_HZ, FILTER_ORDER, PUBLISHED, REQUIRE
                    EmpsData, acceleration_like_for_like, butter_filtfilt, controller_residual,
                    default_data_dir, load_emps, measured_derivatives, relative_errors)
 from .idim import IDIM_COLUMNS, idim_ls
-from .output_error import OutputError, fit, gauss_newton_cov, identify, scipy_comparison, separability
+from .output_error import (FIT_FTOL, OutputError, fit, gauss_newton_cov, identify, scipy_comparison,
+                           separability)
 from .simulation import evaluate, loop_of, simulate_params, start_of
 from .study import EXTRA_START, run_study
 
-__all__ = ["BORDER", "DECIMATE", "EXTRA_START", "FILTER_HZ", "FILTER_ORDER", "IDIM_COLUMNS",
+__all__ = ["BORDER", "DECIMATE", "EXTRA_START", "FILTER_HZ", "FILTER_ORDER", "FIT_FTOL",
+           "IDIM_COLUMNS",
            "PUBLISHED", "REQUIRED", "SIGNALS", "EmpsData", "OutputError",
            "acceleration_like_for_like", "butter_filtfilt", "controller_residual",
            "default_data_dir", "evaluate", "fit", "gauss_newton_cov", "identify", "idim_ls",

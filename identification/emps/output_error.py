@@ -3,9 +3,9 @@ r"""Output-error identification through the differentiable closed loop of
 reference ``qg`` and the recorded pulses, and its position and force are fitted to the
 recording), with Gauss–Newton standard deviations and a separability analysis.
 
-The fit is the project's Levenberg–Marquardt loop, :func:`identification.solve.run`
-(optimistix Levenberg–Marquardt on the exact forward-mode Jacobian of the ``lax.scan``
-closed loop, the loop's statistical stop rule), one start and no prior. It runs twice:
+The fit is the project's Levenberg–Marquardt loop, :func:`identification.solve.run`, on
+the exact forward-mode Jacobian of the ``lax.scan`` closed loop, with one start, no prior
+and the loop's statistical stop rule at the tolerance :data:`FIT_FTOL`. It runs twice:
 once with channel weights set from the starting model, once more with the weights
 re-balanced at the first solution.
 
@@ -26,6 +26,7 @@ from identification.progress import log
 
 from .data import BORDER, EmpsData
 from .simulation import loop_of, start_of
+
 
 class OutputError:
     """Weighted output-error residuals of the closed loop on one recording, as a problem for
@@ -69,26 +70,8 @@ class OutputError:
             s = ea.simulate(p, qg, pulses, loop, axis, q0, v0, u0)
             return s["q"][BORDER:] - qm, s["force"][BORDER:] - F
 
-        @jax.custom_jvp
-        def raw_dense(z):
-            return raw(z)
-
-        @raw_dense.defjvp
-        def raw_dense_jvp(primals, tangents):
-            # the whole Jacobian by forward mode, P tangents in one pass of the scan; the
-            # tangent map is then J·dz, so that a linearisation costs one Jacobian
-            (z,), (dz,) = primals, tangents
-
-            def both(zz):
-                out = raw(zz)
-                return out, out
-
-            (Jq, Jf), out = jax.jacfwd(both, has_aux=True)(z)
-            return out, (Jq @ dz, Jf @ dz)
-
-        self._raw_fn, self._raw_dense = raw, raw_dense
+        self._raw_fn = raw
         self._raw = jax.jit(raw)
-        self._primal = jax.jit(lambda z, w: self.residual(z, forward=False, args=w))
         self._jac = jax.jit(jax.jacfwd(lambda z, w: self.residual(z, args=w)))
 
     @property
@@ -109,27 +92,25 @@ class OutputError:
 
     def residual(self, z, *, forward: bool = True, scale=1.0, args=None):
         """Weighted residuals times ``scale`` (traceable); ``args``: channel weights, default
-        :attr:`weights`. The closed loop is a ``lax.scan``, differentiable in both modes.
-        ``forward=True``: the residual's JVP is the dense forward-mode Jacobian (all P
-        tangents in one pass of the scan) applied to the tangent, so that
-        ``jax.linearize`` (what Levenberg–Marquardt calls) costs one Jacobian and every
-        product with J after it a matrix product; ``forward=False``: the plain scan (for
-        reverse mode). A non-finite simulation gives
-        :data:`identification.solve.BIG_RESIDUAL` everywhere (LM rejects the step)."""
+        :attr:`weights`. The closed loop is a ``lax.scan``, differentiable in forward and
+        reverse mode alike, so ``forward`` changes nothing here. A non-finite simulation
+        gives :data:`identification.solve.BIG_RESIDUAL` everywhere (LM rejects the step)."""
         import jax.numpy as jnp
 
         from identification.solve import BIG_RESIDUAL
 
         w = self.weights if args is None else args
-        eq, ef = (self._raw_dense if forward else self._raw_fn)(z)
+        eq, ef = self._raw_fn(z)
         r = jnp.concatenate([eq * w[0], ef * w[1]]) * scale
         return jnp.where(jnp.all(jnp.isfinite(r)), r, BIG_RESIDUAL)
 
     def primal_residual(self, z, args=None):
-        """Weighted residuals (jitted)."""
+        """Weighted residuals (the jitted simulation of :meth:`set_scales`, weighted)."""
         import jax.numpy as jnp
 
-        return self._primal(jnp.asarray(z), self.weights if args is None else args)
+        w = self.weights if args is None else args
+        eq, ef = self._raw(jnp.asarray(z))
+        return jnp.concatenate([eq * w[0], ef * w[1]])
 
     def residuals(self, z):
         """Weighted residuals at the current scales (numpy)."""
@@ -149,30 +130,51 @@ class OutputError:
         return {**self.fixed, **{k: float(v) for k, v in phys.items()}}
 
 
-def fit(prob: OutputError, z0, max_iter: int = 40, ftol: float | None = None, tag: str = "",
-        progress: bool = False, t0: float | None = None) -> tuple[np.ndarray, dict]:
-    """One fit of ``prob`` at its current channel scales from ``z0``, by
-    :func:`identification.solve.run` (one start, no prior).
+# Stop tolerance of the loop for these fits: the stop rule's window test at FIT_FTOL·σ̂²
+# (identification.solve.converged; the loop's default is 0.5·σ̂²). The results are reported
+# to 4 significant digits, finer than the default resolves where the cost is flat: k and
+# tau_c of the compliant model carry σ ≈ 2 % of their values, and with the offset free
+# (the separability fit) Fc⁺, Fc⁻ and the offset lie in a valley (column-scaled condition
+# number ≈ 540) along which the cost falls by less than 0.5·σ̂² per window well before the
+# minimum.
+FIT_FTOL = 1e-3
 
-    Returns ``(z, info)``; ``info``: ``iterations`` (loop steps, rejected ones included),
-    ``cost`` (½‖r‖² at ``z``), ``converged``, ``n_jev`` (the loop's evaluations of the
-    residual and its Jacobian together, one per step) and ``n_fev`` (those plus the residual
-    evaluation that sets the loop's scaling).
+
+def fit(prob: OutputError, z0, max_iter: int = 40, *, ftol: float = FIT_FTOL, tag: str = "",
+        progress: bool = False, t0: float | None = None):
+    """One fit of ``prob`` at its current channel scales from ``z0`` by
+    :func:`identification.solve.run`: one start, no prior, at most ``max_iter`` iterations.
+
+    Returns ``(z, r, J, info)``: the solution, the weighted residuals and their Jacobian there
+    (as the loop evaluated them at its result), and ``iterations`` (the loop's iterations,
+    rejected steps included), ``cost`` (½‖r‖² at ``z``), ``converged`` (by the loop's stop
+    rule), ``n_jev`` and ``n_fev``. The counts follow the loop's structure rather than a
+    counter on the residual: every iteration, and the evaluation at the result, computes
+    the residuals with their Jacobian once (``n_jev``) and the residuals at a trial point
+    once (``n_fev``).
     """
     from identification import solve
 
     t0 = time.perf_counter() if t0 is None else t0
 
     def callback(it, Z, loss):
-        log(f"{tag} LM step {it}: cost {float(loss[0]):.6g}  ({time.perf_counter() - t0:.1f} s)")
+        log(f"{tag} LM iter {it}: cost {float(loss[0]):.6g}  ({time.perf_counter() - t0:.1f} s)")
 
     run = solve.run(prob, np.asarray(z0, float)[None, :], optimizer="lm", max_iter=max_iter,
                     rtol=1e-6, atol=1e-8, lr=0.0, checkpoint=None, resume=False,
                     progress=progress, callback=callback, fingerprint="emps", prior_sigma=0,
                     residual_args=prob.weights, ftol=ftol)
+    z = run["Z"][0]
+    if run.get("final") is not None:
+        r = run["final"]["r"][0] / run["scale"][0]
+        J = run["final"]["J"][0] / run["scale"][0]
+    else:
+        r, J = prob.residuals(z), prob.jacobian(z)
     it = int(run["iterations"])
-    return run["Z"][0], {"iterations": it, "cost": float(run["loss"][0]),
-                         "converged": bool(run["done_at"][0] >= 0), "n_fev": it + 1, "n_jev": it}
+    n = it + (run.get("final") is not None)
+    return z, np.asarray(r), np.asarray(J), {
+        "iterations": it, "cost": 0.5 * float(r @ r), "converged": bool(run["done_at"][0] >= 0),
+        "n_fev": n, "n_jev": n}
 
 
 def gauss_newton_cov(J, r):
@@ -211,17 +213,18 @@ def separability(J, names, threshold=0.95) -> dict:
 
 
 def identify(data: EmpsData, axis, start: dict, fixed=None, max_iter=40, tag="",
-             ftol: float | None = None):
+             ftol: float = FIT_FTOL):
     """Output-error identification of ``axis`` on ``data`` from physical ``start`` values.
 
-    Two fits by :func:`fit` (``max_iter`` loop steps each): channel scales from the start,
-    then re-balanced at the first solution (the maximum-likelihood weights are the residual
-    levels of the fitted model, not of the start) and fitted again. σ: Gauss–Newton
-    (:func:`gauss_newton_cov`) on the Jacobian at the solution.
+    Two fits by :func:`fit` (at most ``max_iter`` steps each): channel scales from the
+    start, then re-balanced at the first solution (the maximum-likelihood weights are the
+    residual levels of the fitted model, not of the start) and fitted again. σ:
+    Gauss–Newton (:func:`gauss_newton_cov`) on the Jacobian at the solution.
 
     Returns ``parameters`` (``value``, ``std``; fixed ones with ``fixed``), ``info``
     (``iterations``, ``n_fev``, ``n_jev`` summed over both fits as :func:`fit` counts
-    them, ``cost`` and ``converged`` of the second, ``wall_s``, ``scales``),
+    them; ``cost`` of the second;
+    ``converged``: both met the stop rule within ``max_iter``; ``wall_s``; ``scales``),
     ``separability``, ``z``, ``names`` and ``problem``.
     """
     from identification.parametrization import dphys_dfree, to_free
@@ -232,13 +235,11 @@ def identify(data: EmpsData, axis, start: dict, fixed=None, max_iter=40, tag="",
     z0 = np.asarray(to_free(names, start, signed=SIGNED, fraction=FRACTION))
     t0 = time.perf_counter()
     prob.set_scales(z0)
-    z, info1 = fit(prob, z0, max_iter, ftol=ftol, tag=tag, t0=t0)
+    z, _, _, info1 = fit(prob, z0, max_iter, ftol=ftol, tag=tag, t0=t0)
     prob.set_scales(z)
-    z, info2 = fit(prob, z, max_iter, ftol=ftol, tag=tag, t0=t0)
-    r = prob.residuals(z)
-    J = prob.jacobian(z)
-    info = {"iterations": info1["iterations"] + info2["iterations"], "cost": 0.5 * float(r @ r),
-            "converged": info2["converged"],
+    z, r, J, info2 = fit(prob, z, max_iter, ftol=ftol, tag=tag, t0=t0)
+    info = {"iterations": info1["iterations"] + info2["iterations"], "cost": info2["cost"],
+            "converged": info1["converged"] and info2["converged"],
             "n_fev": info1["n_fev"] + info2["n_fev"], "n_jev": info1["n_jev"] + info2["n_jev"],
             "wall_s": time.perf_counter() - t0, "scales": prob.scales}
     cov = gauss_newton_cov(J, r)
@@ -280,5 +281,5 @@ def scipy_comparison(prob: OutputError, z0, ours_wall_s: float, max_nfev=400) ->
     }
 
 
-__all__ = ["OutputError", "fit", "gauss_newton_cov", "identify", "scipy_comparison",
-           "separability"]
+__all__ = ["FIT_FTOL", "OutputError", "fit", "gauss_newton_cov", "identify",
+           "scipy_comparison", "separability"]

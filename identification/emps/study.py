@@ -75,7 +75,7 @@ def run_study(est: EmpsData, val: EmpsData, models=("rigid", "asym", "compliant"
         out["models"][name] = {
             "parameters": fit["parameters"],
             **evaluate(est, val, axis, _values(fit["parameters"])),
-            "fit": {k: fit["info"][k] for k in ("iterations", "n_fev", "n_jev", "wall_s")},
+            "fit": {k: fit["info"][k] for k in ("iterations", "n_fev", "n_jev", "converged", "wall_s")},
             "separability": fit["separability"],
         }
 
