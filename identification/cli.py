@@ -24,7 +24,7 @@ COMMAND_MODULES = (
 )
 
 
-class CLIError(Exception):
+class CLIError(ValueError):
     """A user-facing error: printed as one line, exit status 2."""
 
 
@@ -141,4 +141,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # ``python -m identification.cli``: run the package's own module, whose classes the
+    # commands import (this file runs as a second module, ``__main__``)
+    from identification.cli import main as _main
+
+    sys.exit(_main())

@@ -169,3 +169,34 @@ def test_cli_errors(tmp_path):
     assert "unknown parameter 'nope'" in json.loads(r.stdout)["error"]
     r = _robotau("sweep", "--param", "KT2v=1:2:2", "--step", "q=1", "--out", str(tmp_path / "x.csv"))
     assert r.returncode == 2 and "unknown joint" in r.stderr
+
+
+def test_two_processes_over_loopback_equal_one(tmp_path):
+    """The multi-host path (jax.distributed over 127.0.0.1): two processes, one CPU device each,
+    give the table one process gives; the worker prints one JSON object too."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    argv = ["sweep", "--param", "KT2h=1e4:2e4:2", "--step", "h=5", "--t-final", "0.2", "--rate",
+            "100", "--json", "--no-progress"]
+    cmd = [sys.executable, "-m", "identification.cli"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen(cmd + argv + ["--out", str(tmp_path / "two.csv"), "--coordinator",
+                                            f"127.0.0.1:{port}", "--num-processes", "2",
+                                            "--process-id", str(i)],
+                              cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for i in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-2000:]
+        assert len(out.strip().splitlines()) == 1
+    one = subprocess.run(cmd + argv + ["--out", str(tmp_path / "one.csv")], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stderr[-2000:]
+    assert json.loads(outs[0][0])["devices"] == 2
+    two = np.genfromtxt(tmp_path / "two.csv", delimiter=",", names=True)
+    ref = np.genfromtxt(tmp_path / "one.csv", delimiter=",", names=True)
+    for name in ref.dtype.names:
+        np.testing.assert_allclose(two[name], ref[name], rtol=1e-10, atol=1e-14, err_msg=name)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import numpy as np
@@ -130,11 +131,38 @@ def _member_fn(args, model):
 
 
 def run_sweep(args) -> int:
+    import contextlib
+
+    if args.coordinator and (args.num_processes is None or args.process_id is None):
+        raise CLIError("--coordinator needs --num-processes and --process-id")
+    # the collectives' C++ library prints on the process's stdout: keep stdout for our JSON
+    with _StdoutToStderr() if args.coordinator else contextlib.nullcontext():
+        obj, text = _sweep(args)
+    emit(args, obj, text)
+    return 0
+
+
+class _StdoutToStderr:
+    """File descriptor 1 sent to 2 inside the block (output of C++ libraries included)."""
+
+    def __enter__(self):
+        sys.stdout.flush()
+        self._saved = os.dup(1)
+        os.dup2(2, 1)
+        return self
+
+    def __exit__(self, *exc):
+        sys.stdout.flush()
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
+        return False
+
+
+def _sweep(args) -> tuple[dict, str]:
+    """The sweep itself: its JSON object and its text."""
     import jax
 
     if args.coordinator:
-        if args.num_processes is None or args.process_id is None:
-            raise CLIError("--coordinator needs --num-processes and --process-id")
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
     from identification import sweep as S
@@ -185,8 +213,9 @@ def run_sweep(args) -> int:
         lines = [f"sweep of {total} parameter sets on {jax.device_count()} device(s) -> {args.out}",
                  f"failed members (ok=0): {n_bad}"]
         lines += [f"  {k:>20s}: {lo:.4g} .. {hi:.4g}" for k, (lo, hi) in summary.items()]
-        emit(args, out, "\n".join(lines))
-    return 0
+        return out, "\n".join(lines)
+    return ({"process_id": jax.process_index(), "members": total, "out": None},
+            f"process {jax.process_index()}: computed its shards; process 0 writes {args.out}")
 
 
 __all__ = ["register"]
