@@ -32,7 +32,7 @@ from .recording import REF_COLS, Recording, vec3
 # make dt·|λ|max ≤ H_LAMBDA for the fastest closed-loop mode at the start. At 0.75 the shipped
 # recording (200 Hz, |λ|max ≈ 1.2e3 rad/s: 8 substeps) is reproduced within 0.006 σ of the
 # adaptive solve at rtol 1e-8, and its Jacobian within 0.1 % (tests/test_identification.py).
-H_LAMBDA = 0.5
+H_LAMBDA = 0.65
 
 SIM_RTOL = 1e-8
 SIM_ATOL = 1e-10
