@@ -1,6 +1,12 @@
 r"""The shipped recording fitted in CasADi, the way its own examples do it, and by ``identify``.
 
-    python benchmarks/casadi_fit.py [--substeps 8] [--json-out benchmarks/casadi_fit.json]
+    python benchmarks/casadi_fit.py [--substeps N] [--codegen] [--json-out benchmarks/casadi_fit.json]
+
+``--substeps`` defaults to what ``identify`` picks at the start (``replay.substeps``: 13 with
+``H_LAMBDA = 0.65``); another value makes the CasADi side solve a different discretization
+(a warning says so). ``--codegen`` also times CasADi's generated C (gcc -O1, about a minute of
+compiling on 2 cores). Results: ``--json-out``, and the tables of
+``docs/identification_speed.md`` on stdout (``--from-json`` prints them again).
 
 The problem (the same on both sides, in one process):
 
@@ -32,7 +38,7 @@ Our side: ``identify(csv, estimate="unknown", init=<that start>, n_starts=1, max
 first call in the process (compilation included), iteration times from its callback.
 
 Checks (after the timings): the CasADi right-hand side against ``Lagrange()`` on random states
-(≤ 1e-10 relative), the whole CasADi simulation against ``closed_loop_fixed`` with the same
+(op by op ~1e-15 relative; the jitted model differs by ~2e-10 where belt forces cancel), the whole CasADi simulation against ``closed_loop_fixed`` with the same
 ``n_sub`` (≤ 1e-8 relative to each signal's range), and CasADi's Jacobian at the start against
 JAX's forward-mode one (``Problem.jacobian``).
 """
@@ -40,6 +46,7 @@ JAX's forward-mode one (``Problem.jacobian``).
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import math
 import os
@@ -59,7 +66,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 jax.config.update("jax_enable_x64", True)
 
-import casadi as ca  # noqa: E402
+try:
+    import casadi as ca  # noqa: E402
+except ImportError:                                   # pragma: no cover
+    sys.exit("benchmarks/casadi_fit.py needs CasADi: pip install -e '.[bench]' (or pip install casadi)")
 
 from benchmarks.numpy_model import numpy_params  # noqa: E402
 from identification import solve  # noqa: E402
@@ -276,13 +286,14 @@ class CasadiFit:
         cg.generate(str(d) + os.sep)
         t1 = time.perf_counter()
         so = d / "casadi_fit.so"
-        flags = ["-O2", "-march=native", "-shared", "-fPIC"]
+        flags = ["-O1", "-shared", "-fPIC"]   # -O1: ~75 s for the 25 MB of C
         subprocess.run([cc, *flags, str(d / "casadi_fit.c"), "-o", str(so), "-lm"], check=True)
         t2 = time.perf_counter()
         self.f_r_c = ca.external("r", str(so))
         self.f_rJ_c = ca.external("rJ", str(so))
         self.codegen = {"generate_s": t1 - t0, "compile_s": t2 - t1, "compiler": f"{cc} {' '.join(flags)}",
                         "c_bytes": (d / "casadi_fit.c").stat().st_size, "dir": str(d)}
+        atexit.register(shutil.rmtree, d, True)      # the temporary C and .so, at exit
 
     def residual(self, z, compiled=False):
         f = self.f_r_c if compiled else self.f_r
@@ -352,19 +363,30 @@ def lm_numpy(fit: CasadiFit, z0: np.ndarray, max_iter: int, compiled: bool = Fal
 
 
 # --- checks ------------------------------------------------------------------------------------
-def rhs_check(fit: CasadiFit, p: Params, n: int = 50, seed: int = 1) -> float:
+def rhs_check(fit: CasadiFit, p: Params, n: int = 50, seed: int = 1) -> dict:
+    """Largest relative difference of the CasADi RHS and ``Lagrange()`` at random states near
+    the recording's equilibrium (the metric of ``numpy_model.rhs_check``), against the JAX
+    model evaluated op by op and jitted (XLA fuses and reorders the cancelling belt-force sums,
+    which moves its last digits where the terms cancel)."""
     rng = np.random.default_rng(seed)
     model = Lagrange()
     jrhs = jax.jit(lambda y, u: model(p, y, u))
     y0 = np.asarray(rec_equilibrium(p))
     G = fit.g0
-    worst = 0.0
+    worst = {"eager": 0.0, "jit": 0.0, "jit_rel_to_component_max": 0.0}
+    A, B = [], []
     for _ in range(n):
         y = y0 + rng.normal(size=18) * np.r_[np.full(9, 1e-3), np.full(9, 0.1)]
         u = rng.normal(size=3) * 10.0
-        a = np.asarray(jrhs(y, u))
         b = np.asarray(fit.rhs(y, u, G)).ravel()
-        worst = max(worst, float(np.max(np.abs(a - b) / (np.abs(a) + 1e-9 * np.max(np.abs(a))))))
+        for kind, a in (("eager", np.asarray(model(p, jnp.asarray(y), jnp.asarray(u)))),
+                        ("jit", np.asarray(jrhs(y, u)))):
+            worst[kind] = max(worst[kind],
+                              float(np.max(np.abs(a - b) / (np.abs(a) + 1e-9 * np.max(np.abs(a))))))
+        A.append(a)
+        B.append(b)
+    A, B = np.array(A), np.array(B)
+    worst["jit_rel_to_component_max"] = float(np.max(np.max(np.abs(A - B), 0) / np.max(np.abs(A), 0)))
     return worst
 
 
@@ -431,7 +453,11 @@ def main(argv=None):
     ap.add_argument("--codegen", action="store_true", help="also time CasADi's generated C (gcc)")
     ap.add_argument("--skip-identify", action="store_true")
     ap.add_argument("--skip-checks", action="store_true")
+    ap.add_argument("--from-json", action="store_true", help="only print the tables of --json-out")
     args = ap.parse_args(argv)
+    if args.from_json:
+        print(markdown(json.loads(Path(args.json_out).read_text())))
+        return
     cmd = "python benchmarks/casadi_fit.py " + " ".join(argv if argv is not None else sys.argv[1:])
     out: dict = {"command": cmd.strip(), "machine": {
         "platform.processor()": platform.processor(), "cpu": cpu_name(), "os.cpu_count()": os.cpu_count(),
@@ -464,7 +490,8 @@ def main(argv=None):
     res = lm_numpy(fit, z0, args.max_iter)
     cas = {"backend": "SX virtual machine (expanded sample Function, MX mapaccum over samples)",
            "solver": "Levenberg-Marquardt in NumPy (identification.lm's rule)",
-           "setup_s": fit.setup_s, "first_rJ_eval_s": first_rj, "first_r_eval_s": first_r,
+           "setup_s": fit.setup_s + first_rj + first_r, "construction_s": fit.setup_s,
+           "first_rJ_eval_s": first_rj, "first_r_eval_s": first_r,
            "iteration": summarize_iterations(res["iteration_s"]),
            "iterations": res["iterations"], "converged": res["converged"], "loop_s": res["loop_s"],
            "total_s": fit.setup_s + first_rj + first_r + res["loop_s"],
@@ -531,14 +558,40 @@ def main(argv=None):
                          "jacobian_at_start": jacobian_check(fit, rec, p0, z0)}
         out["checks"]["time_s"] = time.perf_counter() - t
         c = out["checks"]
-        print(f"checks: rhs {c['rhs_max_rel']:.2e}, simulation {c['simulation_at_start']['max_rel_to_signal_max']:.2e}"
+        print(f"checks: rhs {c['rhs_max_rel']['eager']:.2e} (jit {c['rhs_max_rel']['jit']:.2e}), simulation {c['simulation_at_start']['max_rel_to_signal_max']:.2e}"
               f" / {c['simulation_at_casadi_result']['max_rel_to_signal_max']:.2e}, jacobian "
               f"{c['jacobian_at_start']['max_col_rel']:.2e}", flush=True)
     out["machine"]["load_1min_at_end"] = load()
     if args.json_out:
         Path(args.json_out).write_text(json.dumps(out, indent=1) + "\n")
-    print(json.dumps({k: v for k, v in out.items() if k in ("casadi", "identify", "casadi_codegen")},
-                     indent=1, default=str)[:6000])
+    print(markdown(out))
+
+
+def markdown(out: dict) -> str:
+    """The tables of docs/identification_speed.md's CasADi section, from the JSON."""
+    rows = [("CasADi SX virtual machine, NumPy LM", out.get("casadi")),
+            ("CasADi generated C (gcc -O1), NumPy LM", out.get("casadi_codegen")),
+            ("`identify` (JAX, first call: compilation included)", out.get("identify"))]
+    lines = ["| | setup [s] | per iteration [s] (median) | iterations | total [s] | final data cost ½‖r‖² |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for name, r in rows:
+        if not r:
+            continue
+        conv = "" if r["converged"] else " (not converged)"
+        lines.append(f"| {name} | {r['setup_s']:.1f} | {r['iteration']['median_s']:.3f} | "
+                     f"{r['iterations']}{conv} | {r['total_s']:.1f} | {r['data_cost']:.2f} |")
+    lines += ["", "| group | " + " | ".join(n for n, r in rows if r) + " |",
+              "|---|" + "---:|" * sum(1 for _, r in rows if r)]
+    for g in SIX:
+        lines.append(f"| {g} | " + " | ".join(f"{r['six_over_truth'][g]:.4f}" for _, r in rows if r) + " |")
+    m = out["machine"]
+    lines += ["", f"Machine: `platform.processor()` = {m['platform.processor()']!r} ({m['cpu']}), "
+              f"`os.cpu_count()` = {m['os.cpu_count()']}; Python {m['python']}, CasADi {m['casadi']}, "
+              f"jax {m['jax']}, numpy {m['numpy']}. Command: `{out['command']}`; RK4 substeps per "
+              f"sample {out['n_sub']} (identify's own choice at this start: {out['n_sub_identify']}). "
+              f"1-minute load average at the start {m['load_1min_at_start']:.2f}, at the end "
+              f"{m['load_1min_at_end']:.2f}."]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -196,7 +196,7 @@ def real_checkpoint() -> bytes | None:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-            if (d / CKPT).is_file():
+            if "real" not in _CKPT_CACHE and (d / CKPT).is_file():
                 _CKPT_CACHE["real"] = (d / CKPT).read_bytes()
     return _CKPT_CACHE.get("real")
 
@@ -852,15 +852,25 @@ def _env() -> dict:
     return env
 
 
-def _interrupt_when(proc: subprocess.Popen, path: Path, timeout: float) -> bool:
+def _interrupt_when(proc: subprocess.Popen, path: Path, timeout: float) -> str:
+    """SIGINT ``proc`` as soon as ``path`` appears (a checkpoint: kept as the genuine one).
+    Returns what happened: "sent", "finished first" or "never appeared"."""
     t0 = time.monotonic()
     while proc.poll() is None and time.monotonic() - t0 < timeout:
-        if path.is_file() and path.stat().st_size > 0:
-            time.sleep(0.2)
-            proc.send_signal(signal.SIGINT)
-            return True
-        time.sleep(0.05)
-    return False
+        if path.is_file():
+            try:
+                data = path.read_bytes()
+            except OSError:
+                data = b""
+            if data:
+                if path.name == CKPT:
+                    _CKPT_CACHE.setdefault("real", data)
+                if proc.poll() is not None:
+                    return "finished first"
+                proc.send_signal(signal.SIGINT)
+                return "sent"
+        time.sleep(0.02)
+    return "finished first" if path.exists() else "never appeared"
 
 
 def _sha(p: Path) -> str:
@@ -1016,9 +1026,14 @@ def run_case(case: Case, timeout: float) -> Outcome:
     with tempfile.TemporaryDirectory(prefix="robotau-case-") as tmp, \
             tempfile.TemporaryDirectory(prefix="robotau-log-") as logdir:
         d = Path(tmp)
-        for f in case.setup:
-            f(d)
+        try:
+            for f in case.setup:
+                f(d)
+        except Exception as e:  # noqa: BLE001  (a fixture that could not be made)
+            return Outcome(case, "—", 0.0, "", "", "", "—", "—", "—", False,
+                           [f"setup failed: {e}"], [])
         before = snapshot(d)
+        interrupted = False
         argv = case.argv
         named_inputs, named_results, folders = _files_of(argv)
         results = set(named_results) | {r for r in before if any(
@@ -1037,8 +1052,12 @@ def run_case(case: Case, timeout: float) -> Outcome:
             proc = subprocess.Popen(_command(argv), cwd=d, env=_env(), stdout=fo, stderr=fe,
                                     stdin=subprocess.DEVNULL, preexec_fn=pre)
             if case.interrupt:
-                if not _interrupt_when(proc, d / case.interrupt, timeout):
-                    notes.append(f"finished before {case.interrupt} appeared: not interrupted")
+                how = _interrupt_when(proc, d / case.interrupt, timeout)
+                interrupted = how == "sent"
+                if not interrupted:
+                    notes.append(f"not interrupted: {case.interrupt} {how}")
+                else:
+                    notes.append(f"SIGINT sent {time.monotonic() - t0:.1f} s in")
             try:
                 rc: int | str = proc.wait(timeout=max(1.0, timeout - (time.monotonic() - t0)))
             except subprocess.TimeoutExpired:
@@ -1130,7 +1149,7 @@ def run_case(case: Case, timeout: float) -> Outcome:
         problems.append("no JSON object")
     if rc == "timeout":
         problems.append(f"timeout after {timeout:.0f} s")
-    elif case.interrupt:
+    elif case.interrupt and interrupted:
         if rc != 130:
             problems.append(f"exit {rc} after Ctrl-C, expected 130")
     elif case.expect == "fail" and rc == 0:
@@ -1188,14 +1207,18 @@ def write_report(path: Path, outcomes: list[Outcome], summary: dict, total_wall:
          f"`data/robotau_synthetic_01*` cut to its first {REC_ROWS} samples as `rec.csv` + `rec.json`, "
          "`P.json` = the true parameters, `U.csv` a short voltage table, ...). File names are "
          f"relative to that folder; `identify` runs with `{IDENT}`.", "",
-         "Columns: **exit** status; **message**: the first line of the error on stderr (the line "
-         "with `error`, after argparse's usage; the last line of a traceback; else the first line); "
+         "Columns: **exit** status; **message**: the first line of the error on stderr (the "
+         "`robotau CMD: error: ...` line, after argparse's usage and any progress lines; else the "
+         "last line of a traceback; else the first line of stderr); "
          "**JSON**: with `--json`, stdout was exactly one JSON object (`—`: no `--json`); "
          "**input intact**: every file that was there before and is not a result is byte-identical "
          "(sha256); **result intact**: a result that existed is unchanged or replaced by a complete "
          "valid file, no invalid, hidden or `*.tmp` file left; **tb**: stderr holds a traceback; "
          "**verdict**: `ok`, or what is wrong (expected outcome, the culprit not named in the "
-         "message, too slow, wrong file mode).", "",
+         "message, too slow, wrong file mode). Cases that would allocate terabytes run under a "
+         "16 GiB address-space limit (`RLIMIT_AS`), so that a missing bound fails instead of "
+         "swapping the machine. The machine runs as root, so the permission cases (read-only "
+         "folder or file, unreadable file) cannot fail; what happened is recorded.", "",
          "## Summary", "",
          f"- cases: {summary['cases']}",
          f"- tracebacks: {summary['tracebacks']}",
@@ -1214,6 +1237,8 @@ def write_report(path: Path, outcomes: list[Outcome], summary: dict, total_wall:
         for o in rows:
             verdict = "ok" if not o.problems else "**" + "; ".join(o.problems) + "**"
             what = o.case.what + (f" ({o.case.note})" if o.case.note else "")
+            if o.case.memlimit:
+                what += " [16 GiB RLIMIT_AS]"
             if o.notes:
                 what += " — " + "; ".join(o.notes)
             L.append(f"| {o.index} | {_md(what, 300)} | `{_md(o.case.line, 400)}` | {o.rc} | "

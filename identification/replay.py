@@ -29,9 +29,10 @@ from .io import DataError
 from .recording import REF_COLS, Recording, vec3
 
 # Sample-aligned fixed steps (:func:`closed_loop_fixed`): RK4 substeps per sample, as many as
-# make dt·|λ|max ≤ H_LAMBDA for the fastest closed-loop mode at the start. At 0.75 the shipped
-# recording (200 Hz, |λ|max ≈ 1.2e3 rad/s: 8 substeps) is reproduced within 0.006 σ of the
-# adaptive solve at rtol 1e-8, and its Jacobian within 0.1 % (tests/test_identification.py).
+# make dt·|λ|max ≤ H_LAMBDA for the fastest closed-loop mode at the start (13 on the shipped
+# 200 Hz recording). Its Jacobian then matches finite differences of the adaptive solve at
+# rtol 1e-12 to 1e-3 (tests/test_identification.py); benchmarks/identification_profile.py
+# times it against the adaptive solve.
 H_LAMBDA = 0.65
 
 SIM_RTOL = 1e-8

@@ -216,16 +216,15 @@ def identify(data: EmpsData, axis, start: dict, fixed=None, max_iter=40, tag="",
              ftol: float = FIT_FTOL):
     """Output-error identification of ``axis`` on ``data`` from physical ``start`` values.
 
-    Two fits by :func:`fit` (at most ``max_iter`` steps each): channel scales from the
+    Two fits by :func:`fit` (at most ``max_iter`` iterations each): channel scales from the
     start, then re-balanced at the first solution (the maximum-likelihood weights are the
     residual levels of the fitted model, not of the start) and fitted again. σ:
     Gauss–Newton (:func:`gauss_newton_cov`) on the Jacobian at the solution.
 
     Returns ``parameters`` (``value``, ``std``; fixed ones with ``fixed``), ``info``
-    (``iterations``, ``n_fev``, ``n_jev`` summed over both fits as :func:`fit` counts
-    them; ``cost`` of the second;
-    ``converged``: both met the stop rule within ``max_iter``; ``wall_s``; ``scales``),
-    ``separability``, ``z``, ``names`` and ``problem``.
+    (``iterations``, ``n_fev``, ``n_jev`` summed over both fits as :func:`fit` counts them;
+    ``cost`` of the second; ``converged``: both met the stop rule within ``max_iter``;
+    ``wall_s``; ``scales``), ``separability``, ``z``, ``names`` and ``problem``.
     """
     from identification.parametrization import dphys_dfree, to_free
     from robotau_jax.emps_axis import FRACTION, SIGNED
