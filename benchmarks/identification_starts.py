@@ -10,7 +10,7 @@
 3. Per start, from its own Gauss–Newton covariance and SVD: which groups are identifiable
    (relative std < 0.5 %), and whether every one of them is within 2 % of the truth and within
    ±3 of its own σ. Reported: the fraction of the starts that pass.
-4. Wall time of one start, optimistix LM (forward-mode Jacobian) against
+4. Wall time of one start, our Levenberg–Marquardt (forward-mode Jacobian) against
    ``scipy.optimize.least_squares`` (trf, 2-point finite-difference Jacobian) on the same
    residuals with the same simulation tolerances, from the same start.
 """
@@ -36,6 +36,8 @@ jax.config.update("jax_enable_x64", True)
 
 from identification import identify as idf  # noqa: E402
 from identification import solve  # noqa: E402
+from identification.parametrization import BASE_GROUPS_UNKNOWN, group_name  # noqa: E402
+from identification.statistics import covariance, identifiability  # noqa: E402
 from identification.progress import log, show_log_messages  # noqa: E402
 from identification.recording import load_recording, save_recording  # noqa: E402
 from identification.synthesis import RecordOptions, synthesize  # noqa: E402
@@ -75,7 +77,7 @@ def main(argv=None):
         ap.error(f"--range {args.range!r}: expected A:B, two integers (starts A..B-1)")
     if args.from_json:
         out = json.loads(Path(args.json_out).read_text())
-        write_markdown(Path(args.out), out, [idf.group_name(g) for g in idf.BASE_GROUPS_UNKNOWN])
+        write_markdown(Path(args.out), out, [group_name(g) for g in BASE_GROUPS_UNKNOWN])
         return
     cmd = "python benchmarks/identification_starts.py " + " ".join(argv if argv is not None else sys.argv[1:])
 
@@ -90,7 +92,7 @@ def main(argv=None):
         save_recording(rec_path, cols, meta)
     t_record = time.perf_counter() - t0
     rec = load_recording(rec_path)
-    groups = [tuple(g) for g in idf.BASE_GROUPS_UNKNOWN]
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
     prob = idf.Problem(rec, truth, groups)          # truth only fixes the log-scale origin g0
     P = prob.P
     rng = np.random.default_rng(args.start_seed)
@@ -114,10 +116,9 @@ def main(argv=None):
                        prior_center=Z0[i:i + 1])
         t1 = time.perf_counter() - run["elapsed"]   # a resumed start counts its earlier iterations too
         z = run["Z"][0]
-        J = prob.jacobian(z)
-        r = np.asarray(prob.primal_residual(z))
-        st = idf.covariance(J, r)
-        ident, unid = idf.identifiability(prob.names, groups, st)
+        _, r, J = idf.best_fit(prob, run, 0)
+        st = covariance(J, r)
+        ident, unid = identifiability(prob.names, groups, st)
         ratio = np.exp(z)                          # estimate / truth
         rows = {}
         ok = True
@@ -178,7 +179,7 @@ def compare_scipy(prob, z0, max_iter, max_nfev, diff_step, budget_s):
     from scipy.optimize import least_squares
 
     z0 = np.asarray(z0)
-    w = 1.0 / idf.PRIOR_SIGMA
+    w = 1.0 / solve.PRIOR_SIGMA
     f = jax.jit(lambda z: jnp.concatenate([prob.residual(z, forward=False), w * (z - jnp.asarray(z0))]))
     f(jnp.asarray(z0)).block_until_ready()      # both compiled before timing (ours: by the floors runs)
     solve.compiled_solver(prob, "lm", 1e-6, 1e-8, 0.05, w)
@@ -248,10 +249,8 @@ stiffnesses).
 every sample, each over its noise σ (quantization step/√12, the ADC noise). **Parameters**:
 the 24 base parameters of the 33 unknowns (per drive Jm+Jp1, Jp2+Jp3, Jp4, cm+c1, c2, c3, KT1,
 KT2; a sum keeps the split of the initial guess), as z = log(value/initial). **Solver**:
-optimistix Levenberg–Marquardt on the forward-mode Jacobian through diffrax
-(`ForwardMode`), Tsit5 at rtol 1e-8 (at the simulator's default 1e-6 the steps sit on the
-stability limit of the belt modes and the forward sensitivities were 10⁶× off finite
-differences), residuals scaled to ‖r(z₀)‖ = 1 so LM's unit initial damping is meaningful, a
+Levenberg–Marquardt (`identification/lm.py`) on the forward-mode Jacobian of the
+sample-aligned fixed-step replay (RK4, `identification.replay.closed_loop_fixed`), a
 weak log-normal prior (σ = 1 in log, a factor e) centred on the initial guess so directions
 the data do not determine stay put instead of wandering into stiff corners; optax Adam
 (reverse mode) with `--optimizer optax`. Multi-start: `--starts` guesses perturbed by
@@ -301,14 +300,14 @@ def write_markdown(path: Path, out: dict, names):
         reach = sc.get("scipy_time_to_target_s")
         lines += ["", "## Wall time against scipy.optimize.least_squares", "",
                   "One start (start 0), the same residuals (data + the same weak prior) and the same "
-                  "simulation (Tsit5, rtol 1e-8, atol 1e-10). Ours: optimistix Levenberg–Marquardt with the "
-                  "forward-mode Jacobian through diffrax, our convergence test; scipy: `least_squares(method='trf', "
+                  "simulation (the fixed-step replay). Ours: Levenberg–Marquardt with the "
+                  "forward-mode Jacobian, our convergence test; scipy: `least_squares(method='trf', "
                   f"jac='2-point', diff_step={sc.get('diff_step')}, xtol=ftol=gtol=1e-12)` on the jitted residual, "
                   f"until it stops or {sc.get('budget_s', 0):g} s. Compared: the time to reach our final data cost "
                   f"+ 1 (½χ² = {sc['target_cost']:.1f}, about one σ from our optimum). Compile times excluded.", "",
                   "| | wall s | to reach ½χ² ≤ target [s] | iterations / evaluations | best data cost |",
                   "|---|---|---|---|---|",
-                  f"| optimistix LM | {sc['ours_wall_s']:.1f} | {sc['ours_wall_s']:.1f} | {sc['ours_iterations']} iterations | {sc['ours_cost']:.2f} |",
+                  f"| our LM | {sc['ours_wall_s']:.1f} | {sc['ours_wall_s']:.1f} | {sc['ours_iterations']} iterations | {sc['ours_cost']:.2f} |",
                   f"| scipy least_squares | {sc['scipy_wall_s']:.1f} | {'not reached' if reach is None else f'{reach:.1f}'} | "
                   f"{sc['scipy_nfev']} evaluations | {sc['scipy_cost']:.2f} |", "",
                   f"**Ratio scipy / ours: {'≥ ' if sc.get('ratio_is_lower_bound') else ''}"

@@ -46,6 +46,7 @@ OUTPUT_OPTIONS = ("out",)
 FIGURE_OPTIONS = ("plot",)
 INPUT_OPTIONS = ("recording", "input", "params", "init", "gains")
 FIGURE_COMMANDS = ("figure22", "workspace")          # whose --out is a figure
+DIRECTORY_OPTIONS = ("plot_dir",)                    # folders of figures
 
 
 def _check_files(args) -> None:
@@ -66,6 +67,9 @@ def _check_files(args) -> None:
     if args.command == "record":                      # REC.csv and its sidecar REC.json
         outputs += [Path(q).with_suffix(".json") for q in outputs]
     check_outputs(outputs, inputs, figures=figures)
+    for d in given(DIRECTORY_OPTIONS) + (given(("plot",)) if args.command == "emps" else []):
+        if Path(d).exists() and not Path(d).is_dir():
+            raise CLIError(f"{d}: is a file; give a folder for the figures")
 
 
 def emit(args, obj: dict, text: str | None = None) -> None:
@@ -97,6 +101,10 @@ def run_guarded(prog: str, func, args) -> int:
     as_json = getattr(args, "json", False)
     try:
         return int(func(args) or 0)
+    except MemoryError:
+        _error(prog, "the request needs more memory than this machine has; ask for fewer samples, "
+                     "members or a shorter run", as_json)
+        return 2
     except (CLIError, ValueError, RuntimeError, OSError) as e:
         if isinstance(e, OSError) and e.filename is not None:
             msg = f"{e.filename}: {e.strerror or e}"
@@ -128,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except _UsageError as e:
         message, usage = e.args
-        if "--json" in argv:
+        if any(a == "--json" or a.startswith("--json=") for a in argv):
             print(json.dumps({"error": message}), flush=True)
         print(f"{usage}\nrobotau: error: {message}", file=sys.stderr, flush=True)
         return 2

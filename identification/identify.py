@@ -15,7 +15,7 @@ is an output of the closed loop; DIDIM fits the actuator effort in the same way)
 
 Parameters: base groups in log space (:mod:`identification.parametrization`).
 
-Solver: :mod:`identification.solve` (optimistix Levenberg–Marquardt, several starts, a
+Solver: :mod:`identification.solve` (Levenberg–Marquardt, :mod:`identification.lm`; several starts, a
 checkpoint after every iteration so that ``--resume`` continues exactly).
 
 Uncertainty and identifiability: :mod:`identification.statistics` (Gauss–Newton covariance

@@ -113,12 +113,10 @@ def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, opti
     Converged: the cost has stopped moving statistically, i.e. over the last
     STALL_ITERS iterations it fell by less than FTOL·σ̂² (σ̂² = 2·cost/m): the
     parameters moved by a small fraction of a standard deviation, and the last LM
-    step was accepted. (A run of rejected LM steps, where y does not move, is not
-    convergence: the trust region is shrinking to a step that will be accepted.
-    optimistix's own Cauchy test fires there too, far from the optimum, so it is
-    not used.)
-    (on the best cost so far: Adam's cost is not monotone; Adam also needs
-    OPTAX_MIN_ITER iterations before a stall means anything)
+    step was accepted (a run of rejected LM steps, where z does not move, is not
+    convergence: the damping is growing towards a step that will be accepted). The cost
+    compared is the best so far: Adam's is not monotone, and Adam needs OPTAX_MIN_ITER
+    iterations before a stall means anything.
     """
     min_it = STALL_ITERS if optimizer == "lm" else max(STALL_ITERS, OPTAX_MIN_ITER)
     if len(hist_loss) <= min_it:

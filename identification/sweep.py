@@ -46,13 +46,14 @@ from robotau_jax.drive import motor_to_link_ratio
 from robotau_jax.equilibrium import hold_voltage, static_equilibrium
 from robotau_jax.inputs import ConstantInput, SampledInput, joint_index
 from robotau_jax.layout import LINK, MOTOR, N_Q, OPERATING_POINT
-from robotau_jax.params import PARAM_NAMES, Params, validate
+from robotau_jax.params import PARAM_NAMES, Params
 from robotau_jax.references import CosineReference, StepReference
 from robotau_jax.simulate import simulate
 
 from .progress import progress_bar as _bar
 
 BATCH_AXIS = "batch"
+MAX_MEMBERS = 1_000_000     # parameter sets in one sweep (a grid or random draws)
 
 
 # --- the parameter table --------------------------------------------------------------------
@@ -123,6 +124,9 @@ def grid(specs: Sequence[ParamSpec], log: bool = False) -> dict[str, np.ndarray]
         if s.n is None:
             raise ValueError(f"parameter {s.name}: a grid needs N (NAME=LO:HI:N)")
         axes.append(np.geomspace(s.lo, s.hi, s.n) if log else np.linspace(s.lo, s.hi, s.n))
+    size = math.prod(s.n for s in specs)
+    if size > MAX_MEMBERS:
+        raise ValueError(f"the grid has {size:.3g} parameter sets; at most {MAX_MEMBERS:.0e} in one sweep")
     mesh = np.meshgrid(*axes, indexing="ij")
     return {s.name: m.ravel() for s, m in zip(specs, mesh)}
 
@@ -133,6 +137,8 @@ def random_samples(specs: Sequence[ParamSpec], n: int, log: bool = False,
     _check_specs(specs, log)
     if n < 1:
         raise ValueError("the number of random samples must be at least 1")
+    if n > MAX_MEMBERS:
+        raise ValueError(f"{n} random samples; at most {MAX_MEMBERS:.0e} in one sweep")
     rng = np.random.default_rng(seed)
     out = {}
     for s in specs:
@@ -157,7 +163,7 @@ def stack_params(base: Params, values: Mapping[str, np.ndarray]) -> Params:
         raise ValueError(f"unknown parameter name(s) {unknown}")
     leaves = {n: np.broadcast_to(np.asarray(values.get(n, getattr(base, n)), float), (b,)).copy()
               for n in PARAM_NAMES}
-    return validate(Params(**leaves), "sweep")
+    return Params(**leaves)
 
 
 def take(batched: Params, idx) -> Params:

@@ -8,8 +8,11 @@ from collections.abc import Callable
 from pathlib import Path
 
 
-def _plain_open_mode() -> int:
-    """The mode ``open(path, "w")`` would give a new file: 0o666 less the umask."""
+def _plain_open_mode(path: Path) -> int:
+    """The mode ``open(path, "w")`` would leave: an existing file's own, else 0o666 less the
+    umask."""
+    if path.exists():
+        return path.stat().st_mode & 0o7777
     mask = os.umask(0)
     os.umask(mask)
     return 0o666 & ~mask
@@ -33,7 +36,7 @@ def atomic_replace(path: str | os.PathLike, write: Callable[[object], None], *,
             write(f)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, _plain_open_mode())
+        os.chmod(tmp, _plain_open_mode(path))
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

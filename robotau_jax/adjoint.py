@@ -88,7 +88,7 @@ class DiscreteAdjoint(AbstractAdjoint):
 
 class DiffraxAdjoint(AbstractAdjoint):
     """One of diffrax's adjoints (``RecursiveCheckpointAdjoint``, ``ForwardMode`` for
-    ``jax.jacfwd`` and optimistix's least-squares solvers, ...) around ``diffeqsolve``."""
+    ``jax.jacfwd``, ...) around ``diffeqsolve``."""
 
     adjoint: diffrax.AbstractAdjoint = diffrax.RecursiveCheckpointAdjoint()
 

@@ -96,7 +96,7 @@ def simulate(
     :func:`~robotau_jax.adjoint.default_adjoint`: the hand-written reverse mode for Tsit5 (the
     same derivative as diffrax's ``RecursiveCheckpointAdjoint``, several times cheaper; memory
     ``max_steps × ny``). Pass ``diffrax.ForwardMode()`` to differentiate with ``jax.jacfwd``
-    or optimistix's least-squares solvers.
+    or a least-squares solver that differentiates forward.
 
     ``dtmax``: the largest step. ``None`` caps it inside the explicit solver's stability
     region for the vector field's modes at the start (:func:`~robotau_jax.stability.max_stable_step`),

@@ -110,7 +110,8 @@ def run_simulate(args):
         raise CLIError(f"--duration must be > 0, got {duration}")
     if args.params:
         protect.append(args.params)
-    n = int(round(duration * args.rate)) + 1
+    n = O.check_samples(round(duration * args.rate) + 1,
+                        f"--duration {duration:g} s × --rate {args.rate:g} Hz")
     ts = jnp.linspace(0.0, duration, n)
     start = _parse_floats(args.start, 3, "--start")
     y0 = initial_state(model, p, start)

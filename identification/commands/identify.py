@@ -22,7 +22,7 @@ def register(subparsers, parent):
     p.add_argument("--seed", type=O.integer, default=0)
     p.add_argument("--duration", type=O.positive, default=6.0, help="seconds (default 6)")
     p.add_argument("--rate", type=O.positive, default=200.0, help="sample rate [Hz] (default 200)")
-    p.add_argument("--candidates", type=O.nonnegative_int, default=6, help="random trajectories to choose from")
+    p.add_argument("--candidates", type=O.nonnegative_int, default=6, help="random trajectories to choose from (0: one, not scored)")
     p.add_argument("--voltage-noise", type=O.nonnegative, default=0.05, help="std of the logged voltages [V]")
     p.set_defaults(func=cmd_record)
 
@@ -31,7 +31,7 @@ def register(subparsers, parent):
         help="identify drive parameters from a recording (output error, DIDIM closed loop, LM)",
         description="Output-error identification through the differentiable closed-loop simulation "
                     "(the recorded controller in the loop, references from the CSV). Parameters in "
-                    "log space; optimistix Levenberg-Marquardt (default) or optax Adam; vmapped "
+                    "log space; Levenberg-Marquardt (default) or optax Adam; vmapped "
                     "multi-start; checkpoint every iteration (--resume).")
     p.add_argument("recording", help="REC.csv with its sidecar REC.json")
     p.add_argument("--estimate", default="unknown",

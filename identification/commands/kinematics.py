@@ -106,10 +106,15 @@ def build_trajectory(kind: str, start, end, duration: float, D: float, *, theta_
     default = THESIS_LINE if kind == "line" else THESIS_ARC
     start = default[0] if start is None else start
     end = default[1] if end is None else end
-    if kind == "line":
-        return line_trajectory(start, end, duration, D, tb=blend, v=speed, theta_ref=theta_ref)
-    return arc_trajectory(start, end, duration, D, centre=centre, parametrization=param,
-                          tb=blend, v=speed, theta_ref=theta_ref)
+    try:
+        if kind == "line":
+            return line_trajectory(start, end, duration, D, tb=blend, v=speed, theta_ref=theta_ref)
+        return arc_trajectory(start, end, duration, D, centre=centre, parametrization=param,
+                              tb=blend, v=speed, theta_ref=theta_ref)
+    except ValueError as e:
+        if "LSPB" in str(e):       # the timing: name the options that set it
+            raise CLIError(f"--duration/--blend/--speed: {e}") from None
+        raise
 
 
 def sample_times(duration: float, dt: float) -> np.ndarray:
@@ -117,7 +122,8 @@ def sample_times(duration: float, dt: float) -> np.ndarray:
         raise CLIError(f"--dt must be > 0 s, got {dt}")
     if dt > duration:
         raise CLIError(f"--dt {dt} s is longer than the duration {duration} s")
-    return np.linspace(0.0, duration, int(math.ceil(duration / dt - 1e-9)) + 1)
+    n = O.check_samples(math.ceil(duration / dt - 1e-9) + 1, f"--duration {duration:g} s / --dt {dt:g} s")
+    return np.linspace(0.0, duration, n)
 
 
 def summarize(samples, params, **extra) -> dict:

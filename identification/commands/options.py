@@ -74,6 +74,16 @@ def integer(text: str) -> int:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
 
 
+MAX_SAMPLES = 10_000_000    # a sampled output of more is refused before any work
+
+
+def check_samples(n: float, what: str) -> int:
+    """``n`` output samples (duration × rate, duration / step): at most :data:`MAX_SAMPLES`."""
+    if not n <= MAX_SAMPLES:
+        raise ValueError(f"{what} gives {n:.3g} samples; at most {MAX_SAMPLES:.0e}")
+    return int(n)
+
+
 def joint_value(text: str, *, positive_value: bool = False) -> tuple[str, float]:
     """``JOINT=VALUE`` (``vertical=10``): the joint name and a finite value."""
     from robotau_jax.inputs import joint_index

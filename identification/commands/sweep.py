@@ -119,7 +119,11 @@ def _member_fn(args, model):
     t_final = args.t_final if args.t_final is not None else (16.0 if args.controller == "pid-track" else 2.0)
     if t_final <= 0:
         raise CLIError("--t-final must be positive")
-    n = max(2, int(round(t_final * args.rate)) + 1)
+    try:
+        n = max(2, O.check_samples(round(t_final * args.rate) + 1,
+                                   f"--t-final {t_final:g} s × --rate {args.rate:g} Hz"))
+    except ValueError as e:
+        raise CLIError(str(e)) from None
     ts = np.linspace(0.0, t_final, n)
     if args.step:
         j, volts = _joint_value(args.step, "--step")
@@ -168,14 +172,14 @@ def _sweep(args) -> tuple[dict, str]:
     from identification import sweep as S
     from identification.io import write_table
     from robotau_jax.models import get_model
-    from robotau_jax.params import load_params, preset
+    from robotau_jax.params import load_params, preset, validate
 
     if args.chunk < 1:
         raise CLIError("--chunk must be at least 1")
     model = get_model(args.model)
     base = load_params(args.params) if args.params else preset()
     specs, values = _table(args)
-    batched = S.stack_params(base, values)
+    batched = validate(S.stack_params(base, values), "sweep")    # every member physical
     fn, kind = _member_fn(args, model)
     total = S.batch_size(values)
     if args.plot and args.metric:       # known before the work: the member's outputs
