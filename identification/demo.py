@@ -23,8 +23,8 @@ def identify_shipped(out_dir, *, quick: bool = True) -> dict:
     ``identify.png`` into ``out_dir``; return a summary with estimate/truth per identifiable group.
 
     ``quick=True``: one start from a guess off by up to a factor 2 in every base parameter
-    (truth × exp(U(−ln 2, ln 2)), numpy seed 0: the same draw every time), at most 40
-    iterations: about 4 minutes on 2 cores. ``quick=False``: from the thesis's own guesses
+    (truth × exp(U(−ln 2, ln 2)), numpy seed 0: the same draw every time), to convergence
+    (under a minute on 2 cores, ``docs/identification_speed.md``). ``quick=False``: from the thesis's own guesses
     (damping 100–450× too high), 4 starts, up to 150 iterations: much longer.
     """
     out_dir = Path(out_dir)
@@ -38,7 +38,7 @@ def identify_shipped(out_dir, *, quick: bool = True) -> dict:
         init = truth_p.replace(**{n: getattr(truth_p, n) * fk for g, fk in zip(BASE_GROUPS_UNKNOWN, f)
                                   for n in g})
         res = identify(SHIPPED, estimate="unknown", init=init, out=res_path, plot=fig_path,
-                       n_starts=1, max_iter=40, progress=True)
+                       n_starts=1, progress=True)
     else:
         res = identify(SHIPPED, estimate="unknown", out=res_path, plot=fig_path, n_starts=4,
                        max_iter=150, progress=True)
