@@ -27,7 +27,6 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-import robotau_jax  # noqa: E402,F401
 from identification import emps as E  # noqa: E402
 from robotau_jax._io import atomic_write_text  # noqa: E402
 from identification.parametrization import to_free  # noqa: E402
@@ -97,7 +96,7 @@ def main(argv=None):
 
     pub, idim, best = study["published"], study["idim_ls"], study["best"]
     comp = study["models"]["compliant"]
-    floors = {
+    checks = {
         "IDIM-LS within 0.3 % of published M, Fv, Fc": all(
             abs(idim["parameters"][k]["value"] - E.PUBLISHED["parameters"][k][0])
             / E.PUBLISHED["parameters"][k][0] < 0.003 for k in ("M", "Fv", "Fc")),
@@ -188,13 +187,13 @@ def main(argv=None):
           f"- wall time ours / scipy: {race['ours_over_scipy']:.2f} (warm), {race['ours_cold_over_scipy']:.2f} "
           "(ours cold).", "",
           "## Checks", ""]
-    for k, ok in floors.items():
+    for k, ok in checks.items():
         L.append(f"- {'PASS' if ok else 'FAIL'}: {k}")
     L.append("")
     text = "\n".join(L)
     atomic_write_text(a.out, text)
     print(text)
-    print(json.dumps({"checks": floors, "race": race}, default=float), file=sys.stderr)
+    print(json.dumps({"checks": checks, "race": race}, default=float), file=sys.stderr)
     return 0
 
 

@@ -81,11 +81,11 @@ def main(argv=None):
         return
     cmd = "python benchmarks/identification_starts.py " + " ".join(argv if argv is not None else sys.argv[1:])
 
-    work = Path(args.workdir or tempfile.mkdtemp(prefix="robotau_floors_"))
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="robotau_starts_"))
     work.mkdir(parents=True, exist_ok=True)
     truth = load_params(TRUTH)
     t0 = time.perf_counter()
-    rec_path = work / "floors_recording.csv"
+    rec_path = work / "starts_recording.csv"
     if not rec_path.exists():
         cols, meta = synthesize(truth, seed=args.seed, opts=RecordOptions(
             notes=f"identification-starts recording, seed {args.seed}"), progress=lambda e: log(f"record: {e}"))
@@ -105,14 +105,14 @@ def main(argv=None):
     # --range share the work (one per core).
 
     def start_file(i):
-        return work / f"floors_start_{i:03d}.json"
+        return work / f"start_{i:03d}.json"
 
     for i in range(lo, min(hi, args.starts)):
         if start_file(i).exists():
             continue
         run = solve.run(prob, Z0[i:i + 1], optimizer="lm", max_iter=args.max_iter, rtol=1e-6, atol=1e-8,
-                       lr=0.05, checkpoint=work / f"floors_{i}.ckpt.npz", resume=True, progress=True,
-                       callback=None, fingerprint=prob.fingerprint(extra=("floors", i, Z0[i].tolist())),
+                       lr=0.05, checkpoint=work / f"start_{i}.ckpt.npz", resume=True, progress=True,
+                       callback=None, fingerprint=prob.fingerprint(extra=("start", i, Z0[i].tolist())),
                        prior_center=Z0[i:i + 1])
         t1 = time.perf_counter() - run["elapsed"]   # a resumed start counts its earlier iterations too
         z = run["Z"][0]
@@ -181,7 +181,7 @@ def compare_scipy(prob, z0, max_iter, max_nfev, diff_step, budget_s):
     z0 = np.asarray(z0)
     w = 1.0 / solve.PRIOR_SIGMA
     f = jax.jit(lambda z: jnp.concatenate([prob.residual(z, forward=False), w * (z - jnp.asarray(z0))]))
-    f(jnp.asarray(z0)).block_until_ready()      # both compiled before timing (ours: by the floors runs)
+    f(jnp.asarray(z0)).block_until_ready()      # both compiled before timing (ours: by the runs from random starts)
     solve.compiled_solver(prob, "lm", 1e-6, 1e-8, 0.05, w)
     t = time.perf_counter()
     ours = solve.run(prob, z0[None, :], optimizer="lm", max_iter=max_iter, rtol=1e-6, atol=1e-8, lr=0.05,
