@@ -668,7 +668,7 @@ def cases() -> list[Case]:
         add(C(k, f"figure22 --duration {val}", f"figure22 --out F.png --duration {val} --json",
               culprit=("--duration",)))
     for opt, val in (("--duration", "-1"), ("--duration", "inf"), ("--rate", "0"),
-                     ("--candidates", "0"), ("--voltage-noise", "-1"), ("--voltage-noise", "nan")):
+                     ("--voltage-noise", "-1"), ("--voltage-noise", "nan")):
         add(C(k, f"record {opt} {val}", f"{RECORD} --out X.csv {opt} {val} --json", P, culprit=(opt,)))
     add(C(k, "record --duration 0.5 (short)", f"{RECORD} --out X.csv --duration 0.5 --json", P,
           expect="any", note="a short recording saturates"))

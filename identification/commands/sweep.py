@@ -88,10 +88,13 @@ def _table(args):
 
     if not args.param:
         raise CLIError("give at least one --param NAME=LO:HI:N")
-    specs = [S.parse_param(t, need_n=args.samples is None) for t in args.param]
-    if args.samples is not None:
-        return specs, S.random_samples(specs, args.samples, args.log, args.seed)
-    return specs, S.grid(specs, args.log)
+    try:
+        specs = [S.parse_param(t, need_n=args.samples is None) for t in args.param]
+        if args.samples is not None:
+            return specs, S.random_samples(specs, args.samples, args.log, args.seed)
+        return specs, S.grid(specs, args.log)
+    except ValueError as e:
+        raise CLIError(f"--param: {e}") from None
 
 
 def _member_fn(args, model):
@@ -182,7 +185,7 @@ def _sweep(args) -> tuple[dict, str]:
     batched = validate(S.stack_params(base, values), "sweep")    # every member physical
     fn, kind = _member_fn(args, model)
     total = S.batch_size(values)
-    if args.plot and args.metric:       # known before the work: the member's outputs
+    if args.metric:                     # known before the work: the member's outputs
         names = [k for k in jax.eval_shape(fn, S.member(batched, 0)) if k not in ("ok", "num_steps")]
         if args.metric not in names:
             raise CLIError(f"--metric {args.metric!r}: not a metric of this sweep; one of {names}")
