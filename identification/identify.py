@@ -135,7 +135,13 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
              sim_atol: float | None = None,
              lr: float = 0.05, progress: bool = True, checkpoint: str | os.PathLike | None = None,
              callback: Callable | None = None) -> dict:
-    """Identify ``estimate`` from the recording; write RESULT.json atomically; return it."""
+    """Identify ``estimate`` from the recording; write RESULT.json atomically; return it.
+
+    The closed loop is replayed by fixed RK4 steps per sample (:func:`~identification.replay.closed_loop_fixed`);
+    ``sim_rtol``/``sim_atol`` given replay it by diffrax's adaptive solver at those tolerances
+    instead (slower; the integrator of record). ``rtol``/``atol`` are the optimizer's and are
+    not used by Levenberg–Marquardt, whose stop rule is :func:`identification.solve.converged`.
+    """
     t_start = time.perf_counter()
     rec = load_recording(rec_path)
     if isinstance(init, Params):
