@@ -48,7 +48,7 @@ def register(subparsers, parent):
     p.add_argument("--seed", type=O.integer, default=0)
     p.add_argument("--optimizer", choices=("lm", "optax"), default="lm")
     p.add_argument("--max-iter", type=O.count, default=None,
-                   help="iteration cap (default: identify.DEFAULT_MAX_ITER)")
+                   help="iteration cap (default 150)")
     p.add_argument("--lr", type=O.positive, default=0.05, help="optax learning rate (log space)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_identify)
