@@ -110,7 +110,7 @@ def main(argv=None):
     for i in range(lo, min(hi, args.starts)):
         if start_file(i).exists():
             continue
-        run = solve.run(prob, Z0[i:i + 1], optimizer="lm", max_iter=args.max_iter, rtol=1e-6, atol=1e-8,
+        run = solve.run(prob, Z0[i:i + 1], optimizer="lm", max_iter=args.max_iter,
                        lr=0.05, checkpoint=work / f"start_{i}.ckpt.npz", resume=True, progress=True,
                        callback=None, fingerprint=prob.fingerprint(extra=("start", i, Z0[i].tolist())),
                        prior_center=Z0[i:i + 1])
@@ -182,9 +182,9 @@ def compare_scipy(prob, z0, max_iter, max_nfev, diff_step, budget_s):
     w = 1.0 / solve.PRIOR_SIGMA
     f = jax.jit(lambda z: jnp.concatenate([prob.residual(z, forward=False), w * (z - jnp.asarray(z0))]))
     f(jnp.asarray(z0)).block_until_ready()      # both compiled before timing (ours: by the runs from random starts)
-    solve.compiled_solver(prob, "lm", 1e-6, 1e-8, 0.05, w)
+    solve.compiled_solver(prob, "lm", 0.05, w)
     t = time.perf_counter()
-    ours = solve.run(prob, z0[None, :], optimizer="lm", max_iter=max_iter, rtol=1e-6, atol=1e-8, lr=0.05,
+    ours = solve.run(prob, z0[None, :], optimizer="lm", max_iter=max_iter, lr=0.05,
                     checkpoint=None, resume=False, progress=True, callback=None, fingerprint="scipy-cmp",
                     prior_center=z0[None, :])
     t_ours = time.perf_counter() - t

@@ -131,16 +131,15 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
              preset_name: str = "thesis_tables", model: str = "lagrange", out: str | os.PathLike | None = None,
              plot: str | os.PathLike | None = None, resume: bool = False, n_starts: int = 4,
              spread: float = 1.5, seed: int = 0, optimizer: str = "lm", max_iter: int = solve.DEFAULT_MAX_ITER,
-             rtol: float = 1e-6, atol: float = 1e-8, sim_rtol: float | None = None,
-             sim_atol: float | None = None,
+             sim_rtol: float | None = None, sim_atol: float | None = None,
              lr: float = 0.05, progress: bool = True, checkpoint: str | os.PathLike | None = None,
              callback: Callable | None = None) -> dict:
     """Identify ``estimate`` from the recording; write RESULT.json atomically; return it.
 
     The closed loop is replayed by fixed RK4 steps per sample (:func:`~identification.replay.closed_loop_fixed`);
     ``sim_rtol``/``sim_atol`` given replay it by diffrax's adaptive solver at those tolerances
-    instead (slower; the integrator of record). ``rtol``/``atol`` are the optimizer's and are
-    not used by Levenberg–Marquardt, whose stop rule is :func:`identification.solve.converged`.
+    instead (slower; the integrator of record). Levenberg–Marquardt stops by
+    :func:`identification.solve.converged`.
     """
     t_start = time.perf_counter()
     rec = load_recording(rec_path)
@@ -157,8 +156,8 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     inputs = (rec.path, rec.sidecar) + ((init,) if isinstance(init, (str, os.PathLike)) else ())
     check_outputs([out, plot, ck], inputs)
     Z0 = start_points(prob.P, n_starts, spread, seed)
-    fp = prob.fingerprint(extra=(optimizer, n_starts, spread, seed, rtol, atol, lr, Z0.tolist()))
-    run = solve.run(prob, Z0, optimizer=optimizer, max_iter=max_iter, rtol=rtol, atol=atol, lr=lr,
+    fp = prob.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist()))
+    run = solve.run(prob, Z0, optimizer=optimizer, max_iter=max_iter, lr=lr,
                checkpoint=ck, resume=resume, progress=progress, callback=callback, fingerprint=fp)
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start)
     if not result["fit"]["simulation_ok"]:

@@ -51,14 +51,14 @@ def _restore(fresh, leaves: list[np.ndarray]):
     return eqx.combine(dyn, static)
 
 
-def compiled_solver(problem, optimizer: str, rtol: float, atol: float, lr: float,
+def compiled_solver(problem, optimizer: str, lr: float,
                       w_prior: float, with_args: bool = False):
     """Vmapped, jitted ``init(Z, (C, scale))`` and ``step(Z, state, (C, scale))``, cached on the
     problem so that successive runs on the same recording compile once (call it ahead of a
     timed run to leave compilation out). ``with_args``: the functions take ``(C, scale, A)``
     and pass ``args=A`` (per start) to ``problem.residual`` (see :func:`run`'s
     ``residual_args``)."""
-    key = (optimizer, rtol, atol, lr, w_prior) + (("args",) if with_args else ())
+    key = (optimizer, lr, w_prior) + (("args",) if with_args else ())
     if key in problem._compiled:
         return problem._compiled[key]
 
@@ -138,8 +138,7 @@ def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, opti
     return done
 
 
-def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
-         atol: float, lr: float, checkpoint: Path | None, resume: bool, progress: bool,
+def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, checkpoint: Path | None, resume: bool, progress: bool,
          callback: Callable | None, fingerprint: str, prior_center: np.ndarray | None = None,
          prior_sigma: float | None = None, residual_args=None, ftol: float | None = None,
          xtol: float | None = None) -> dict:
@@ -169,7 +168,7 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, rtol: float,
         r0 = [np.asarray(problem.primal_residual(z, args=residual_args) if with_args
                          else problem.primal_residual(z)) for z in Z0]
         scale = jnp.asarray([1.0 / max(float(np.linalg.norm(r)), 1e-300) for r in r0])
-    init_v, step_v = compiled_solver(problem, optimizer, rtol, atol, lr, w_prior, with_args)
+    init_v, step_v = compiled_solver(problem, optimizer, lr, w_prior, with_args)
     args = (C, scale)
     if with_args:
         args += (jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)),

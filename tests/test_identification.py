@@ -59,7 +59,7 @@ def test_resume_from_checkpoint(rec, tmp_path):
     prob = idf.Problem(load_recording(path), preset(KT2v=2.4e4 * 1.6, c3v=0.04 / 1.8),
                        idf.parse_estimate(EST))
     Z0 = idf.start_points(prob.P, 2, 1.3, 0)
-    kw = dict(optimizer="lm", max_iter=12, rtol=1e-6, atol=1e-8, lr=0.05, progress=False,
+    kw = dict(optimizer="lm", max_iter=12, lr=0.05, progress=False,
               fingerprint="test")
     full = solve.run(prob, Z0, checkpoint=None, resume=False, callback=None, **kw)
     ck = tmp_path / "ck.npz"

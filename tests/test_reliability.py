@@ -103,7 +103,7 @@ class _Line:
         return self.residual(jnp.asarray(z))
 
 
-KW = dict(optimizer="lm", max_iter=3, rtol=1e-6, atol=1e-8, lr=0.05, progress=False,
+KW = dict(optimizer="lm", max_iter=3, lr=0.05, progress=False,
           callback=None, fingerprint="line")
 
 

@@ -161,7 +161,7 @@ def fit(prob: OutputError, z0, max_iter: int = 40, *, ftol: float = FIT_FTOL, ta
         log(f"{tag} LM iter {it}: cost {float(loss[0]):.6g}  ({time.perf_counter() - t0:.1f} s)")
 
     run = solve.run(prob, np.asarray(z0, float)[None, :], optimizer="lm", max_iter=max_iter,
-                    rtol=1e-6, atol=1e-8, lr=0.0, checkpoint=None, resume=False,
+                    lr=0.0, checkpoint=None, resume=False,
                     progress=progress, callback=callback, fingerprint="emps", prior_sigma=0,
                     residual_args=prob.weights, ftol=ftol)
     z = run["Z"][0]
