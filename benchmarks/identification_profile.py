@@ -63,8 +63,16 @@ def timed(fn, *args, repeat: int = 3):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "identification_profile.json"))
+    ap.add_argument("--save-start", metavar="P.json",
+                    help="only write the demo's start as a parameter file (for `robotau identify "
+                         "--init`) and stop")
     args = ap.parse_args(argv)
     p0 = demo_start()
+    if args.save_start:
+        from robotau_jax.params import save_params
+
+        save_params(p0, args.save_start)
+        return 0
     rec = load_recording(REC)
     res: dict = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
                  "command": "python benchmarks/identification_profile.py"}

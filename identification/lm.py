@@ -37,7 +37,9 @@ class LMState(NamedTuple):
 
 
 def init(z) -> LMState:
-    f = jnp.float64
+    """The state before the first iteration from ``z`` (its dtypes are the step's, so the
+    step compiles once)."""
+    f = z.dtype
     return LMState(jnp.array(LAMBDA0, f), jnp.array(2.0, f), jnp.array(0, jnp.int32),
                    jnp.array(jnp.inf, f))
 

@@ -90,15 +90,13 @@ def compiled_solver(problem, optimizer: str, lr: float,
             return 0.5 * jnp.sum(r ** 2) + 0.5 * jnp.sum((w_prior * scale * (z - c)) ** 2)
 
         def init1(z, args):
-            return (opt.init(z), obj(z, args), jnp.asarray(jnp.inf))
+            return opt.init(z)
 
-        def step1(z, s, args):
-            ost, _, prev = s
+        def step1(z, ost, args):
             val, g = jax.value_and_grad(obj)(z, args)
             upd, ost = opt.update(g, ost, z)
-            z2 = optax.apply_updates(z, upd)
-            return (z2, (ost, val, val), jnp.asarray(True), val, jnp.asarray(jnp.inf),
-                    jnp.asarray(0), None)
+            return (optax.apply_updates(z, upd), ost, jnp.asarray(True), val,
+                    jnp.asarray(jnp.inf), jnp.asarray(0), None)
     else:
         raise ValueError(f"unknown optimizer {optimizer!r}; use 'lm' or 'optax'")
     out = (eqx.filter_jit(eqx.filter_vmap(init1)), eqx.filter_jit(eqx.filter_vmap(step1)))
