@@ -326,6 +326,9 @@ def lm_numpy(fit: CasadiFit, z0: np.ndarray, max_iter: int, compiled: bool = Fal
             hist_loss.append(np.array([0.5 * float(r[:m] @ r[:m])]))
         g = J.T @ r
         H = J.T @ J
+        w, V = np.linalg.eigh(H)
+        keep = w > np.finfo(float).eps * z.size * max(w.max(), 0.0)
+        dec = 0.5 * float(np.sum((V.T @ g)[keep] ** 2 / w[keep]))
         damping = lam * np.max(np.diag(H))
         try:
             delta = np.linalg.solve(H + damping * np.eye(z.size), -g)
@@ -349,7 +352,7 @@ def lm_numpy(fit: CasadiFit, z0: np.ndarray, max_iter: int, compiled: bool = Fal
         it += 1
         hist_loss.append(np.array([0.5 * float(r[:m] @ r[:m])]))
         done = solve.converged(hist_loss, hist_z, z[None], np.array([ok]), np.array([step]),
-                               np.array([rejections]), m, "lm")
+                               np.array([rejections]), m, "lm", decrement=np.array([dec]))
         if bool(done[0]):
             done_at = it
         hist_z.append(z[None].copy())

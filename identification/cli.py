@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
+from pathlib import Path
 
 # topic modules, in the order their subcommands appear in ``robotau --help``
 COMMAND_MODULES = (
@@ -123,11 +125,37 @@ def _error(prog: str, msg: str, as_json: bool, label: str = "error: ") -> None:
     print(f"{prog}: {label}{msg}", file=sys.stderr, flush=True)
 
 
+CACHE_ENV = "ROBOTAU_CACHE_DIR"
+
+
+def compilation_cache() -> Path | None:
+    """Keep compiled XLA programs between runs (JAX's persistent compilation cache), so that a
+    second ``identify``, ``validate`` or ``design`` of the same recording skips most of its
+    compilation. The folder is ``$ROBOTAU_CACHE_DIR``, by default
+    ``$XDG_CACHE_HOME/robotau_jax`` (``~/.cache/robotau_jax``); ``ROBOTAU_CACHE_DIR=off``
+    turns it off. A folder that cannot be created means no cache, not an error."""
+    import jax
+
+    d = os.environ.get(CACHE_ENV)
+    if d is not None and d.strip().lower() in ("", "0", "off", "no", "none", "false"):
+        return None
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    path = Path(d) if d else Path(base) / "robotau_jax"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     import jax
 
     # identification and gradient checks need float64; everything here is SI and double precision
     jax.config.update("jax_enable_x64", True)
+    compilation_cache()
     from identification.progress import show_log_messages
 
     show_log_messages()

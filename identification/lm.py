@@ -34,6 +34,7 @@ class LMState(NamedTuple):
     nu: jax.Array             # growth factor of λ after a rejection
     rejections: jax.Array     # rejected steps in a row
     step: jax.Array           # largest |δ| of the last step tried
+    decrement: jax.Array      # ½gᵀH⁺g at the last Jacobian: what a full Gauss–Newton step would gain
 
 
 def init(z) -> LMState:
@@ -41,7 +42,20 @@ def init(z) -> LMState:
     step compiles once)."""
     f = z.dtype
     return LMState(jnp.array(LAMBDA0, f), jnp.array(2.0, f), jnp.array(0, jnp.int32),
-                   jnp.array(jnp.inf, f))
+                   jnp.array(jnp.inf, f), jnp.array(jnp.inf, f))
+
+
+def decrement(g, H):
+    r"""The Gauss–Newton decrement ``½ gᵀH⁺g``: the cost reduction the undamped Gauss–Newton
+    step predicts, i.e. ``½ δᵀHδ`` with ``δ`` the step to the minimum of the local quadratic
+    model. Divided by ``σ̂²`` it is half the squared Mahalanobis distance (in the metric of
+    the covariance ``σ̂²H⁻¹``) between ``z`` and that minimum, so that a decrement below
+    ``c·σ̂²`` puts every parameter within ``√(2c)`` standard deviations of it. Directions
+    with no curvature (pseudo-inverse) do not count."""
+    w, V = jnp.linalg.eigh(H)
+    tol = jnp.finfo(H.dtype).eps * H.shape[0] * jnp.maximum(jnp.max(w), 0.0)
+    proj = V.T @ g
+    return 0.5 * jnp.sum(jnp.where(w > tol, proj ** 2 / jnp.where(w > tol, w, 1.0), 0.0))
 
 
 def residual_and_jacobian(fn, z, args):
@@ -70,8 +84,9 @@ def step(fn, z, state: LMState, args):
                     state.lam * state.nu)
     new = LMState(lam=jnp.clip(lam, *LAMBDA_RANGE), nu=jnp.where(ok, 2.0, 2.0 * state.nu),
                   rejections=jnp.where(ok, 0, state.rejections + 1).astype(jnp.int32),
-                  step=jnp.max(jnp.abs(jnp.where(jnp.isfinite(delta), delta, jnp.inf))))
+                  step=jnp.max(jnp.abs(jnp.where(jnp.isfinite(delta), delta, jnp.inf))),
+                  decrement=decrement(g, H))
     return jnp.where(ok, z + delta, z), new, ok, jnp.where(ok, r_try, r), r, J
 
 
-__all__ = ["LMState", "init", "residual_and_jacobian", "step"]
+__all__ = ["LMState", "decrement", "init", "residual_and_jacobian", "step"]

@@ -29,11 +29,13 @@ from .io import DataError
 from .recording import REF_COLS, Recording, vec3
 
 # Sample-aligned fixed steps (:func:`closed_loop_fixed`): RK4 substeps per sample, as many as
-# make dt·|λ|max ≤ H_LAMBDA for the fastest closed-loop mode at the start (13 on the shipped
-# 200 Hz recording). Its Jacobian then matches finite differences of the adaptive solve at
-# rtol 1e-12 to 1e-3 (tests/test_identification.py); benchmarks/identification_profile.py
-# times it against the adaptive solve.
-H_LAMBDA = 0.65
+# make dt·|λ|max ≤ H_LAMBDA for the fastest closed-loop mode at the start (9 on the shipped
+# 200 Hz recording). The replay's error is then a few thousandths of the noise σ per sample
+# (0.005σ at most, 0.0007σ rms on the shipped recording at its truth, against 60 substeps),
+# which moves the estimates by less than σ/10 jointly; its Jacobian matches finite
+# differences of the adaptive solve at rtol 1e-12 to 1e-3 (tests/test_identification.py);
+# benchmarks/identification_profile.py times it against the adaptive solve.
+H_LAMBDA = 1.0
 
 SIM_RTOL = 1e-8
 SIM_ATOL = 1e-10

@@ -32,6 +32,7 @@ PRIOR_SIGMA = 1.0            # weak log-normal prior on every group, centred at 
 STALL_ITERS = 6              # convergence: cost change over this many iterations ...
 FTOL = 0.5                   # ... below FTOL·σ̂²
 XTOL = 1e-6                  # largest log-parameter change over STALL_ITERS iterations that counts as stopped
+DTOL = 0.005                 # or: Gauss–Newton decrement below DTOL·σ̂², i.e. within √(2·DTOL) = 0.1σ of the minimum
 OPTAX_MIN_ITER = 50
 CHECKPOINT_KEYS = ("Z", "n_state", "iteration", "hist_loss", "hist_z", "done_at", "elapsed",
                    "fingerprint")
@@ -78,7 +79,7 @@ def compiled_solver(problem, optimizer: str, lr: float,
         def step1(z, s, args):
             z2, s2, accepted, r2, r, J = lm.step(fn, z, s, args)
             return (z2, s2, accepted, 0.5 * jnp.sum(r2[:problem.m] ** 2), s2.step, s2.rejections,
-                    (r[:problem.m], J[:problem.m]))
+                    s2.decrement, (r[:problem.m], J[:problem.m]))
     elif optimizer == "optax":
         import optax
 
@@ -96,7 +97,7 @@ def compiled_solver(problem, optimizer: str, lr: float,
             val, g = jax.value_and_grad(obj)(z, args)
             upd, ost = opt.update(g, ost, z)
             return (optax.apply_updates(z, upd), ost, jnp.asarray(True), val,
-                    jnp.asarray(jnp.inf), jnp.asarray(0), None)
+                    jnp.asarray(jnp.inf), jnp.asarray(0), jnp.asarray(jnp.inf), None)
     else:
         raise ValueError(f"unknown optimizer {optimizer!r}; use 'lm' or 'optax'")
     out = (eqx.filter_jit(eqx.filter_vmap(init1)), eqx.filter_jit(eqx.filter_vmap(step1)))
@@ -105,10 +106,14 @@ def compiled_solver(problem, optimizer: str, lr: float,
 
 
 def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, optimizer: str,
-              ftol: float = FTOL, xtol: float = XTOL):
+              ftol: float = FTOL, xtol: float = XTOL, decrement=None, dtol: float = DTOL):
     """The stop rule, per start.
 
-    Converged: the cost has stopped moving statistically, i.e. over the last
+    Converged at once when the Gauss–Newton decrement at the last Jacobian
+    (:func:`identification.lm.decrement`, LM only) is below ``dtol·σ̂²``: the local quadratic
+    model puts its minimum within √(2·dtol) standard deviations (jointly, in the metric of the
+    covariance) of the current point, and no further iteration would change the estimate by
+    more than that. Otherwise converged when the cost has stopped moving statistically, i.e. over the last
     STALL_ITERS iterations it fell by less than FTOL·σ̂² (σ̂² = 2·cost/m): the
     parameters moved by a small fraction of a standard deviation, and the last LM
     step was accepted (a run of rejected LM steps, where z does not move, is not
@@ -117,8 +122,11 @@ def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, opti
     iterations before a stall means anything.
     """
     min_it = STALL_ITERS if optimizer == "lm" else max(STALL_ITERS, OPTAX_MIN_ITER)
+    near = np.zeros_like(accepted)
+    if decrement is not None and hist_loss:
+        near = np.asarray(decrement) <= dtol * 2.0 * np.asarray(hist_loss[-1]) / m
     if len(hist_loss) <= min_it:
-        return np.zeros_like(accepted)
+        return near
     best_now = np.min(np.asarray(hist_loss), axis=0)
     best_before = np.min(np.asarray(hist_loss[:-STALL_ITERS]), axis=0)
     stalled = (best_before - best_now) <= ftol * 2.0 * best_now / m
@@ -132,7 +140,7 @@ def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, opti
     # reject every step: once it has rejected STALL_ITERS in a row and the step it
     # would try next is below XTOL, no step the simulation resolves lowers the cost.
     at_limit = (np.asarray(rejections) >= STALL_ITERS) & (np.asarray(proposal) <= xtol)
-    done = (stalled & accepted) | ((moved <= xtol) & (moved > 0)) | at_limit
+    done = (stalled & accepted) | ((moved <= xtol) & (moved > 0)) | at_limit | near
     return done
 
 
@@ -217,7 +225,7 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
     it = it0
     try:
         while it < max_iter and not np.all(done_at >= 0):
-            Zn, state, done, loss, proposal, rejections, at_z = step_v(Z, state, args)
+            Zn, state, done, loss, proposal, rejections, dec, at_z = step_v(Z, state, args)
             if not hist_loss:                       # the starting cost, from the first step
                 hist_loss.append(0.5 * np.sum(np.asarray(at_z[0]) ** 2, axis=1))
             Z = Zn
@@ -225,7 +233,8 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
             accepted = np.asarray(done)
             hist_loss.append(np.asarray(loss) / np.asarray(scale) ** 2)
             done = converged(hist_loss, hist_z, np.asarray(Z), accepted, np.asarray(proposal),
-                             np.asarray(rejections), problem.m, optimizer, ftol=ftol, xtol=xtol)
+                             np.asarray(rejections), problem.m, optimizer, ftol=ftol, xtol=xtol,
+                             decrement=np.asarray(dec) if optimizer == "lm" else None)
             done_at = np.where((done_at < 0) & done, it, done_at)
             hist_z.append(np.asarray(Z))
             if checkpoint is not None:

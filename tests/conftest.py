@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import atexit
 import json
+import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import jax
@@ -12,6 +16,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))   # import bench, numpy_model
 jax.config.update("jax_enable_x64", True)
+# the CLI's persistent compilation cache: one per test session, not the user's
+os.environ["ROBOTAU_CACHE_DIR"] = tempfile.mkdtemp(prefix="robotau-test-cache-")
+atexit.register(shutil.rmtree, os.environ["ROBOTAU_CACHE_DIR"], True)
 
 
 @pytest.fixture

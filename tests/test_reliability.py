@@ -214,3 +214,23 @@ def test_results_are_strict_json_with_plain_file_mode(tmp_path):
     os.umask(mask)
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_compilation_cache_folder_from_the_environment(tmp_path, monkeypatch):
+    import jax
+
+    from identification.cli import CACHE_ENV, compilation_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        monkeypatch.setenv(CACHE_ENV, "off")
+        assert compilation_cache() is None
+        blocker = tmp_path / "file"
+        blocker.write_text("x")
+        monkeypatch.setenv(CACHE_ENV, str(blocker / "cache"))     # under a file: no cache, no error
+        assert compilation_cache() is None
+        monkeypatch.setenv(CACHE_ENV, str(tmp_path / "c"))
+        assert compilation_cache() == tmp_path / "c" and (tmp_path / "c").is_dir()
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
