@@ -45,6 +45,7 @@ from .io import DataError, check_outputs, write_json
 from .parametrization import (group_initial_values, group_name, parse_estimate, scale_groups,
                               start_points)
 from .plots import plot_identification, plot_signals
+from .progress import log
 from .recording import OUTPUTS, Recording, load_recording, noise_sigmas
 from .replay import SIM_ATOL, SIM_RTOL, closed_loop, closed_loop_fixed, loop_setup, substeps
 from .statistics import covariance, identifiability, relative_errors
@@ -218,6 +219,10 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
     for n, v in fixed.items():
         params[n] = {"value": v, "std": None, "initial": v, "fixed": True}
     done_at = run["done_at"]
+    per_signal = np.sqrt(np.mean(np.asarray(r).reshape(-1, len(prob.signals)) ** 2, axis=0))
+    warnings = fit_warnings(math.sqrt(st["sigma2"]), dict(zip(prob.signals, per_signal)), final, best)
+    for w in warnings:
+        log(f"warning: {w}")
     starts = [{"start": i, "initial_scale": [float(x) for x in np.exp(Z0[i])], "final_cost": _f(final[i]),
                "converged": bool(done_at[i] >= 0), "iterations": int(done_at[i]) if done_at[i] >= 0 else run["iterations"],
                "values": [float(x) for x in prob.values(run["Z"][i])]}
@@ -235,7 +240,9 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
         "singular_values": (st["s"] / st["s"][0] if st["s"][0] > 0 else st["s"]).tolist(),
         "fit": {"rel_err_pct": relative_errors(sim, prob.meas, prob.signals),
                 "cost": _f(0.5 * float(r @ r)), "sigma_hat": math.sqrt(st["sigma2"]),
+                "sigma_hat_per_signal": {c: _f(v) for c, v in zip(prob.signals, per_signal)},
                 "simulation_ok": bool(ok)},
+        "warnings": warnings,
         "converged": bool(done_at[best] >= 0),
         "iterations": int(done_at[best]) if done_at[best] >= 0 else int(run["iterations"]),
         "best_start": best,
@@ -244,6 +251,31 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
         "optimizer_wall_time_s": float(run["elapsed"]),
         "wall_time_s": float(time.perf_counter() - t_start),
     }
+
+
+SIGMA_HAT_WARN = 1.5          # overall residual level, in units of the stated noise
+SIGMA_HAT_SIGNAL_WARN = 2.0   # one signal's
+WORSE_START = 2.0             # a start whose ½χ² ends this much above the best one's
+
+
+def fit_warnings(sigma_hat: float, per_signal: dict, final_costs, best: int) -> list[str]:
+    """What the fit's residuals say against it: a residual level above the noise the sidecar
+    states (the model, or the sidecar's description of the controller and sensors, does not
+    explain the data: the σ reported are then too small and the estimates may be biased), and
+    starts that stopped in a worse minimum."""
+    out = []
+    loud = {c: v for c, v in per_signal.items() if v > SIGMA_HAT_SIGNAL_WARN}
+    if sigma_hat > SIGMA_HAT_WARN or loud:
+        worst = ", ".join(f"{c} {v:.2g}" for c, v in sorted(per_signal.items(), key=lambda kv: -kv[1])[:3])
+        out.append(f"sigma_hat = {sigma_hat:.3g}: the residuals are larger than the noise the sidecar "
+                   f"states (per signal, worst: {worst}); the model or the sidecar's controller and "
+                   "sensor description does not explain the data, so the standard deviations are "
+                   "optimistic and the estimates may be biased")
+    for i, c in enumerate(np.asarray(final_costs, float)):
+        if i != best and c > final_costs[best] + WORSE_START:
+            out.append(f"start {i} stopped at cost {c:.6g}, {c - final_costs[best]:.3g} above the best "
+                       f"(start {best}): a different local minimum")
+    return out
 
 
 def _f(x):

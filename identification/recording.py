@@ -240,6 +240,7 @@ def _check_sidecar(path: Path, side: Path, cols: dict, meta: dict) -> None:
         for key in ("ki", "kaw", "u_ff"):
             if key in ctrl:
                 vec3(ctrl[key], f"controller {key}", str(side))
+        _check_timing(side, ctrl, t)
         if ctrl["type"] == "PD" and any(v != 0 for v in vec3(ctrl.get("ki", 0.0), "ki", str(side))):
             raise DataError(f"{side}: controller type PD with non-zero ki")
         missing = [c for c in REF_COLS if c not in cols]
@@ -247,9 +248,41 @@ def _check_sidecar(path: Path, side: Path, cols: dict, meta: dict) -> None:
             raise DataError(f"{side}: sidecar describes a closed-loop {ctrl['type']} controller but "
                             f"{path.name} lacks the reference column(s) {missing}; the sidecar "
                             "disagrees with the CSV")
+    if "motor_to_link_ratio" in meta:
+        ratio = vec3(meta["motor_to_link_ratio"], "'motor_to_link_ratio'", str(side))
+        if not all(v > 0 for v in ratio):
+            raise DataError(f"{side}: 'motor_to_link_ratio' must be positive; got {ratio!r}")
     ic = meta.get("initial_condition", "equilibrium")
     if ic != "equilibrium":
         raise DataError(f"{side}: initial_condition {ic!r} is not supported (only 'equilibrium')")
+
+
+VELOCITY_ESTIMATES = {"continuous": ("exact",), "sampled": ("difference",)}
+
+
+def _check_timing(side: Path, ctrl: dict, t: np.ndarray) -> None:
+    """The controller's timing keys: ``sample_period_s`` (absent: continuous), ``delay_samples``
+    (0 or 1 controller periods) and ``velocity`` (how the derivative's speed is obtained)."""
+    Tc = ctrl.get("sample_period_s")
+    kind = "continuous" if Tc is None else "sampled"
+    if Tc is not None:
+        if not _is_number(Tc) or not Tc > 0:
+            raise DataError(f"{side}: controller sample_period_s must be a positive number; got {Tc!r}")
+        if t.size >= 2:
+            h = float(np.median(np.diff(t)))
+            n = round(h / Tc)
+            if n < 1 or abs(n * Tc - h) > 1e-6 * h:
+                raise DataError(f"{side}: controller sample_period_s = {Tc:g} s must divide the "
+                                f"recording's sample period {h:g} s (1, 2, 3, ... controller cycles "
+                                "per logged sample)")
+    d = ctrl.get("delay_samples", 0)
+    if d not in (0, 1) or isinstance(d, bool) or (d and Tc is None):
+        raise DataError(f"{side}: controller delay_samples must be 0 or 1 (controller periods, "
+                        f"sampled-data controllers only); got {d!r}")
+    v = ctrl.get("velocity", VELOCITY_ESTIMATES[kind][0])
+    if v not in VELOCITY_ESTIMATES[kind]:
+        raise DataError(f"{side}: controller velocity {v!r} is not supported for a {kind} controller; "
+                        f"accepted: {list(VELOCITY_ESTIMATES[kind])}")
 
 
 def save_recording(path: str | os.PathLike, columns: dict[str, np.ndarray], meta: dict, *,
@@ -266,12 +299,31 @@ def save_recording(path: str | os.PathLike, columns: dict[str, np.ndarray], meta
 
 
 def noise_sigmas(meta: dict, cols=OUTPUTS) -> np.ndarray:
-    """Per-output measurement standard deviation implied by the sidecar (quantization q/√12)."""
+    r"""Per-output measurement standard deviation implied by the sidecar: quantization q/√12 for
+    the encoders, ``voltage_noise_std`` for the voltages.
+
+    A sampled-data controller (``controller.sample_period_s`` = T) computes its voltage from
+    quantized encoders, with the speed by backward difference, so the logged voltage also
+    carries the quantization error e ~ U(±q/2) of every reading through the gains:
+    ``σ_u² = σ_ADC² + (kp² + 2·kd²/T²)·q²/12``, q the motor encoder's resolution in link units
+    (``encoder_resolution`` / ``motor_to_link_ratio``). The replay sees the exact encoder
+    angle (rounding has no useful derivative), so this is the noise it cannot explain.
+    """
     res = meta.get("encoder_resolution", {})
+    ctrl = meta.get("controller") or {}
+    jitter = np.zeros(3)
+    T = ctrl.get("sample_period_s")
+    ratio = meta.get("motor_to_link_ratio")
+    if T is not None and ratio is not None:
+        kp = np.asarray(vec3(ctrl.get("kp", 0.0), "kp", "sidecar"))
+        kd = np.asarray(vec3(ctrl.get("kd", 0.0), "kd", "sidecar"))
+        q = np.array([float(res.get(c, 0.0)) for c in MOTOR_COLS]) / np.asarray(vec3(ratio, "ratio", "sidecar"))
+        jitter = (kp ** 2 + 2.0 * kd ** 2 / float(T) ** 2) * q ** 2 / 12.0
     out = []
     for c in cols:
         if c in U_COLS:
-            out.append(max(float(meta.get("voltage_noise_std", 0.0)), 1e-3))
+            adc = max(float(meta.get("voltage_noise_std", 0.0)), 1e-3)
+            out.append(math.sqrt(adc ** 2 + float(jitter[U_COLS.index(c)])))
         else:
             out.append(float(res.get(c, 1e-5 if c in ("r", "z") else 1e-4)) / math.sqrt(12.0))
     return np.asarray(out)

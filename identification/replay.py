@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from robotau_jax.controllers import PID
-from robotau_jax.drive import voltage_limits
+from robotau_jax.drive import motor_to_link_ratio, voltage_limits
 from robotau_jax.equilibrium import static_equilibrium
 from robotau_jax.layout import LINK, MOTOR
 from robotau_jax.params import Params
@@ -44,7 +44,12 @@ TRUTH_ATOL = 1e-12
 
 
 class LoopSetup(eqx.Module):
-    """Everything the closed-loop replay needs, as arrays (a pytree, so it can be vmapped)."""
+    """Everything the closed-loop replay needs, as arrays (a pytree, so it can be vmapped).
+
+    ``cycles`` = 0: the continuous PID of :class:`robotau_jax.controllers.PID`. ``cycles`` ≥ 1:
+    the sampled-data PID of :func:`closed_loop_fixed`, run ``cycles`` times per sample interval
+    (controller period = sample period / cycles), its output applied ``delay`` controller
+    periods late."""
 
     ts: jax.Array
     ref_q: jax.Array      # (n, 3)
@@ -55,6 +60,9 @@ class LoopSetup(eqx.Module):
     kaw: jax.Array
     u_ff: jax.Array
     umax: jax.Array
+    ratio: jax.Array | None = None              # encoder → link units; None: the params' nominal
+    cycles: int = eqx.field(static=True, default=0)
+    delay: int = eqx.field(static=True, default=0)
 
 
 def reference_velocity(t: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -79,7 +87,23 @@ def loop_setup(rec: Recording, p: Params) -> LoopSetup:
         kp=jnp.asarray(vec3(c["kp"], "kp", side)), ki=jnp.asarray(vec3(c.get("ki", 0.0), "ki", side)),
         kd=jnp.asarray(vec3(c["kd"], "kd", side)),
         kaw=jnp.asarray(vec3(c.get("kaw", 20.0), "kaw", side)),
-        u_ff=jnp.asarray(vec3(c.get("u_ff", 0.0), "u_ff", side)), umax=jnp.asarray(umax))
+        u_ff=jnp.asarray(vec3(c.get("u_ff", 0.0), "u_ff", side)), umax=jnp.asarray(umax),
+        ratio=(jnp.asarray(vec3(rec.meta["motor_to_link_ratio"], "motor_to_link_ratio", side))
+               if "motor_to_link_ratio" in rec.meta else None),
+        **controller_timing(c, float(np.median(np.diff(t))), side))
+
+
+def controller_timing(c: dict, h: float, where: str) -> dict:
+    """``cycles`` and ``delay`` of :class:`LoopSetup` from a sidecar's controller entry:
+    ``sample_period_s`` absent means a continuous controller."""
+    Tc = c.get("sample_period_s")
+    if Tc is None:
+        return {"cycles": 0, "delay": 0}
+    cycles = int(round(h / Tc))
+    if cycles < 1 or abs(cycles * Tc - h) > 1e-6 * h:
+        raise DataError(f"{where}: controller sample_period_s = {Tc:g} s must divide the recording's "
+                        f"sample period {h:g} s (the drive runs 1, 2, 3, ... cycles per logged sample)")
+    return {"cycles": cycles, "delay": int(c.get("delay_samples", 0))}
 
 
 def closed_loop(model, p: Params, setup: LoopSetup, *, adjoint=None, rtol: float = SIM_RTOL,
@@ -93,10 +117,10 @@ def closed_loop(model, p: Params, setup: LoopSetup, *, adjoint=None, rtol: float
     limited by accuracy rather than by the stability of the belt modes, so the forward-mode
     sensitivities solved on the primal's steps agree with finite differences.
     """
-    ref = SampledReference(setup.ts, setup.ref_q, setup.ref_qd, jnp.zeros_like(setup.ref_q))
+    if setup.cycles:
+        raise ValueError("closed_loop: a sampled-data controller is replayed by closed_loop_fixed")
     y0, u_hold = static_equilibrium(model, p, setup.ref_q[0])
-    ctrl = PID(p, ref, setup.kp, setup.ki, setup.kd, umax=setup.umax, kaw=setup.kaw,
-               u_ff=setup.u_ff, x0=u_hold - setup.u_ff)
+    ctrl = _pid(p, setup, u_hold - setup.u_ff)
     tr = simulate(model, p, y0, setup.ts, controller=ctrl, adjoint=adjoint, rtol=rtol, atol=atol,
                   max_steps=max_steps, throw=False)
     out = jnp.concatenate([tr.ys[:, jnp.array(MOTOR)], tr.ys[:, jnp.array(LINK)], tr.us], axis=1)
@@ -125,15 +149,18 @@ _RK4 = np.array([[0.0, 0.0, 1 / 6], [0.5, 0.5, 1 / 3], [0.5, 0.5, 1 / 3], [1.0, 
 
 def _pid(p: Params, setup: LoopSetup, x0) -> PID:
     ref = SampledReference(setup.ts, setup.ref_q, setup.ref_qd, jnp.zeros_like(setup.ref_q))
-    return PID(p, ref, setup.kp, setup.ki, setup.kd, umax=setup.umax, kaw=setup.kaw,
-               u_ff=setup.u_ff, x0=x0)
+    pid = PID(p, ref, setup.kp, setup.ki, setup.kd, umax=setup.umax, kaw=setup.kaw,
+              u_ff=setup.u_ff, x0=x0)
+    return pid if setup.ratio is None else eqx.tree_at(lambda c: c.ratio, pid, setup.ratio)
 
 
 def substeps(model, p: Params, setup: LoopSetup) -> int:
-    """RK4 substeps per sample for :func:`closed_loop_fixed`: dt·|λ|max ≤ :data:`H_LAMBDA`,
-    λ the eigenvalues of the closed loop's Jacobian at the starting equilibrium."""
+    """RK4 substeps per sample (per controller period for a sampled-data controller) for
+    :func:`closed_loop_fixed`: dt·|λ|max ≤ :data:`H_LAMBDA`, λ the eigenvalues of the closed
+    loop's Jacobian at the starting equilibrium (with the continuous PID: the fastest modes are
+    the plant's own)."""
     lam = np.linalg.eigvals(np.asarray(_closed_loop_jacobian(model, p, setup)))
-    h = float(setup.ts[1] - setup.ts[0])
+    h = float(setup.ts[1] - setup.ts[0]) / max(setup.cycles, 1)    # per controller period
     return max(1, int(np.ceil(h * float(np.max(np.abs(lam))) / H_LAMBDA)))
 
 
@@ -151,7 +178,7 @@ def _closed_loop_jacobian(model, p: Params, setup: LoopSetup):
     return jax.jacfwd(field)(s0)
 
 
-def closed_loop_fixed(model, p: Params, setup: LoopSetup, *, n_sub: int):
+def closed_loop_fixed(model, p: Params, setup: LoopSetup, *, n_sub: int, quantum=None):
     r""":func:`closed_loop` by classical RK4 with ``n_sub`` equal steps inside every sample
     interval (as a drive's own loop would be simulated), as one ``lax.scan``: the same
     outputs, a cost fixed in advance (no step-size control, so vmapped starts cost what one
@@ -161,7 +188,14 @@ def closed_loop_fixed(model, p: Params, setup: LoopSetup, *, n_sub: int):
 
         k1 = f(t, s),  k2 = f(t + dt/2, s + dt/2·k1),  k3 = f(t + dt/2, s + dt/2·k2),
         k4 = f(t + dt, s + dt·k3),   s ← s + dt/6·(k1 + 2k2 + 2k3 + k4),   dt = h/n_sub.
+
+    A sampled-data controller (``setup.cycles`` ≥ 1) is replayed by :func:`_sampled_loop`
+    instead, with ``n_sub`` RK4 steps per controller period and the voltage held between
+    updates; ``quantum`` (motor-encoder counts in rad, (3,)) quantizes what it measures (for
+    making recordings: a quantized replay has no useful derivatives).
     """
+    if setup.cycles:
+        return _sampled_loop(model, p, setup, n_sub=n_sub, quantum=quantum)
     y0, u_hold = static_equilibrium(model, p, setup.ref_q[0])
     pid = _pid(p, setup, u_hold - setup.u_ff)
     ny = model.n_y
@@ -198,4 +232,77 @@ def closed_loop_fixed(model, p: Params, setup: LoopSetup, *, n_sub: int):
     ys, xs = ss[:, :ny], ss[:, ny:]
     us = jax.vmap(lambda t, y, x: pid(t, y, x)[0])(ts, ys, xs)
     out = jnp.concatenate([ys[:, jnp.array(MOTOR)], ys[:, jnp.array(LINK)], us], axis=1)
+    return out, jnp.all(jnp.isfinite(out))
+
+
+def _sampled_loop(model, p: Params, setup: LoopSetup, *, n_sub: int, quantum=None):
+    r"""The drive's discrete PID: at every controller instant ``t_c`` (period ``T = h/cycles``)
+
+        q_c = Q(θ1(t_c))/N,   v_c = (q_c − q_{c−1})/T            (speed by backward difference)
+        e_c = r(t_c) − q_c,   u_raw = kp·e_c + x_c + kd·(ṙ(t_c) − v_c) + u_ff,   u_c = clip(u_raw, ±umax)
+        x_{c+1} = x_c + T·(ki·e_c + kaw·(u_c − u_raw))              (forward-Euler integrator, volts)
+
+    ``r, ṙ``: the ``*_ref`` columns and their central differences, linear between samples;
+    ``Q``: the encoder's quantization (none with ``quantum=None``). The voltage ``u_c`` is held
+    (zero-order hold) from ``t_c + delay·T`` for one period; the logged voltage of a sample is
+    the ``u_c`` computed at its instant. At the start (the equilibrium) ``q_{−1} = q_0``,
+    ``x_0`` = hold voltage − ``u_ff`` and the voltage pending from before the start is the hold
+    voltage.
+    """
+    y0, u_hold = static_equilibrium(model, p, setup.ref_q[0])
+    ratio = motor_to_link_ratio(p) if setup.ratio is None else setup.ratio
+    ts, nc, ny = setup.ts, setup.cycles, model.n_y
+    motor = jnp.array(MOTOR)
+
+    def measure(y):
+        th = y[motor]
+        if quantum is not None:
+            th = jnp.round(th / quantum) * quantum
+        return th / ratio
+
+    def control(c, y, k, frac, T):
+        x, q_prev, u_pending = c
+        q_ref = setup.ref_q[k] + frac * (setup.ref_q[k + 1] - setup.ref_q[k])
+        qd_ref = setup.ref_qd[k] + frac * (setup.ref_qd[k + 1] - setup.ref_qd[k])
+        q = measure(y)
+        e = q_ref - q
+        u_raw = setup.kp * e + x + setup.kd * (qd_ref - (q - q_prev) / T) + setup.u_ff
+        u = jnp.clip(u_raw, -setup.umax, setup.umax)
+        x = x + T * (setup.ki * e + setup.kaw * (u - u_raw))
+        applied = u if setup.delay == 0 else u_pending
+        return (x, q, u), applied, u
+
+    def hold(y, u, dt):                         # n_sub RK4 steps with the voltage held
+        def step(y, _):
+            def stage(carry, cab):
+                k, acc = carry
+                k = model(p, y + cab[1] * dt * k, u)
+                return (k, acc + cab[2] * k), None
+
+            (_, acc), _ = jax.lax.scan(stage, (jnp.zeros_like(y), jnp.zeros_like(y)), _RK4)
+            return y + dt * acc, None
+
+        return jax.lax.scan(step, y, None, length=n_sub)[0]
+
+    def sample(carry, k):
+        h = ts[k + 1] - ts[k]
+        T = h / nc
+
+        def cycle(carry, j):
+            y, c = carry
+            c, applied, u = control(c, y, k, j / nc, T)
+            return (hold(y, applied, T / n_sub), c), u
+
+        (y, c), us = jax.lax.scan(cycle, carry, jnp.arange(nc, dtype=ts.dtype))
+        return (y, c), (carry[0], us[0])
+
+    q0 = measure(y0)
+    c0 = (u_hold - setup.u_ff, q0, u_hold)
+    (yN, cN), (ys, us) = jax.lax.scan(sample, (y0, c0), jnp.arange(ts.shape[0] - 1))
+    # the last sample: its state and the voltage the controller computes there
+    k_last = ts.shape[0] - 2
+    _, _, uN = control(cN, yN, k_last, 1.0, (ts[-1] - ts[-2]) / nc)
+    ys = jnp.concatenate([ys, yN[None]])
+    us = jnp.concatenate([us, uN[None]])
+    out = jnp.concatenate([ys[:, motor], ys[:, jnp.array(LINK)], us], axis=1)
     return out, jnp.all(jnp.isfinite(out))

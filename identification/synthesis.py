@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import diffrax
 import jax
@@ -27,7 +27,8 @@ from robotau_jax.params import Params
 
 from .parametrization import BASE_GROUPS_UNKNOWN, scale_groups
 from .recording import FORMAT, LINK_COLS, MOTOR_COLS, REF_COLS, U_COLS, noise_sigmas
-from .replay import TRUTH_ATOL, TRUTH_RTOL, LoopSetup, closed_loop, reference_velocity
+from .replay import (TRUTH_ATOL, TRUTH_RTOL, LoopSetup, closed_loop, closed_loop_fixed,
+                     reference_velocity, substeps)
 
 WORKSPACE_CENTRE = (math.pi / 2, 0.49, 0.52)
 DEFAULT_AMPLITUDE = (0.12, 0.05, 0.05)     # peak excursion from the centre [rad, m, m]
@@ -101,6 +102,9 @@ class RecordOptions:
     linear_resolution: float = 5e-6              # r, z linear scales [m]
     voltage_noise_std: float = 0.05              # ADC noise on the logged voltages [V]
     excitation_params: Params | None = None      # where the design is evaluated (default: truth)
+    controller_period: float | None = None       # sampled-data PID at this period [s]; None: continuous
+    delay: int = 0                               # its output applied this many periods late (0 or 1)
+    excitation: FourierTrajectory | None = None  # a designed reference (robotau design) instead of random draws
     notes: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -110,14 +114,39 @@ def _round_like_csv(x: np.ndarray) -> np.ndarray:
     return np.array([float(f"{v:.10g}") for v in np.ravel(x)]).reshape(np.shape(x))
 
 
-def _design_setup(p: Params, traj: FourierTrajectory, t: np.ndarray, opts: RecordOptions,
+def _cycles(opts: RecordOptions) -> int:
+    if opts.controller_period is None:
+        return 0
+    h = 1.0 / opts.sample_rate
+    n = int(round(h / opts.controller_period))
+    if n < 1 or abs(n * opts.controller_period - h) > 1e-6 * h:
+        raise ValueError(f"record: --controller-period {opts.controller_period:g} s must divide the "
+                         f"sample period {h:g} s (1, 2, 3, ... controller cycles per logged sample)")
+    return n
+
+
+def _design_setup(p: Params, traj, t: np.ndarray, opts: RecordOptions,
                   umax: np.ndarray) -> LoopSetup:
     q, _ = traj(t)
     q = _round_like_csv(q)
     return LoopSetup(ts=jnp.asarray(t), ref_q=jnp.asarray(q), ref_qd=jnp.asarray(reference_velocity(t, q)),
                      kp=jnp.asarray(opts.kp, float), ki=jnp.asarray(opts.ki, float),
                      kd=jnp.asarray(opts.kd, float), kaw=jnp.asarray(opts.kaw, float),
-                     u_ff=hold_voltage(p, q[0]), umax=jnp.asarray(umax))
+                     u_ff=hold_voltage(p, q[0]), umax=jnp.asarray(umax),
+                     ratio=motor_to_link_ratio(p), cycles=_cycles(opts),
+                     delay=int(opts.delay) if opts.controller_period is not None else 0)
+
+
+def _truth_run(model, p: Params, setup: LoopSetup, res: dict):
+    """The recorded run: the adaptive solve at the truth's tolerances for a continuous PID; for
+    a sampled-data PID, its exact discrete loop on quantized encoders, RK4 at four times the
+    substeps identification uses."""
+    if not setup.cycles:
+        return jax.jit(lambda pp, s: closed_loop(model, pp, s, rtol=TRUTH_RTOL, atol=TRUTH_ATOL,
+                                                  max_steps=2_000_000))(p, setup)
+    quantum = jnp.asarray([res[c] for c in MOTOR_COLS])
+    n_sub = 4 * substeps(model, p, setup)
+    return jax.jit(lambda pp, s: closed_loop_fixed(model, pp, s, n_sub=n_sub, quantum=quantum))(p, setup)
 
 
 def excitation_score(model, p: Params, setup: LoopSetup, groups, sigma: np.ndarray) -> dict:
@@ -155,7 +184,8 @@ def _choose_excitation(model, p_design: Params, t, opts: RecordOptions, umax, si
     best, tried = None, []
     for c in range(max(1, opts.candidates)):
         traj = FourierTrajectory.random(rng, period, opts.n_harmonics, opts.amplitude)
-        setup = _design_setup(p_design, traj, t, opts, umax)
+        # screened and scored with the continuous PID (the sampled one at a fast rate is close)
+        setup = _design_setup(p_design, traj, t, replace(opts, controller_period=None), umax)
         y, ok = sim(p_design, setup)
         y = np.asarray(y)
         link = y[:, 3:6]
@@ -207,31 +237,45 @@ def synthesize(p_true: Params, *, seed: int = 0, opts: RecordOptions | None = No
             else np.asarray(voltage_limits(p_true), float))
     res = _encoder_resolution(opts)
     sigma = noise_sigmas({"encoder_resolution": res, "voltage_noise_std": opts.voltage_noise_std})
-    entry, traj, tried = _choose_excitation(model, opts.excitation_params or p_true, t, opts,
-                                            umax, sigma, rng, progress)
+    if opts.excitation is not None:
+        traj = opts.excitation
+        entry, tried = {"designed": True}, []
+    else:
+        entry, traj, tried = _choose_excitation(model, opts.excitation_params or p_true, t, opts,
+                                                umax, sigma, rng, progress)
     setup = _design_setup(p_true, traj, t, opts, umax)
-    y, ok = jax.jit(lambda pp, s: closed_loop(model, pp, s, rtol=TRUTH_RTOL, atol=TRUTH_ATOL,
-                                              max_steps=2_000_000))(p_true, setup)
+    y, ok = _truth_run(model, p_true, setup, res)
     if not bool(ok):
         raise RuntimeError("record: the closed-loop simulation of the true parameters failed")
+    if opts.excitation is not None:
+        entry["saturated_fraction"] = float(np.mean(np.abs(np.asarray(y)[:, 6:9]) >= umax * (1 - 1e-9)))
     cols = _measure(np.asarray(y), setup, t, res, opts, rng)
+    controller = {"type": "PID", "kp": list(opts.kp), "ki": list(opts.ki), "kd": list(opts.kd),
+                  "kaw": list(opts.kaw),
+                  "u_ff": [float(v) for v in np.asarray(setup.u_ff)],
+                  "feedback": "motor encoders, converted to link units by motor_to_link_ratio",
+                  "reference_velocity": "central differences of the *_ref columns"}
+    if setup.cycles:
+        controller.update(sample_period_s=float(opts.controller_period), delay_samples=setup.delay,
+                          velocity="difference")
+    else:
+        controller["velocity"] = "exact"
+    excitation = traj.to_json()
+    excitation.update({"selected": entry, "candidates": tried,
+                       "criterion": "condition number of the noise-scaled sensitivity of the 24 "
+                                    "base parameters (smaller is better)"} if opts.excitation is None
+                      else {"source": "designed (robotau design)"})
     meta = {
         "format": FORMAT,
         "synthetic": True,
         "sample_rate_hz": float(opts.sample_rate),
-        "controller": {"type": "PID", "kp": list(opts.kp), "ki": list(opts.ki), "kd": list(opts.kd),
-                       "kaw": list(opts.kaw),
-                       "u_ff": [float(v) for v in np.asarray(setup.u_ff)],
-                       "feedback": "motor encoders, converted to link units by the nominal ratio",
-                       "reference_velocity": "central differences of the *_ref columns"},
+        "controller": controller,
         "encoder_resolution": res,
         "voltage_limit": [float(v) for v in umax],
         "voltage_noise_std": float(opts.voltage_noise_std),
         "initial_condition": "equilibrium",
         "motor_to_link_ratio": np.asarray(motor_to_link_ratio(p_true)).tolist(),
-        "excitation": {**traj.to_json(), "selected": entry, "candidates": tried,
-                       "criterion": "condition number of the noise-scaled sensitivity of the 24 "
-                                    "base parameters (smaller is better)"},
+        "excitation": excitation,
         "seed": int(seed),
         "notes": ("SYNTHETIC recording made by `robotau record` with the robotau_jax Lagrange "
                   "model (not a real arm). " + opts.notes).strip(),

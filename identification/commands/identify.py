@@ -20,10 +20,21 @@ def register(subparsers, parent):
     p.add_argument("--preset", default="thesis_tables")
     p.add_argument("--out", required=True, help="REC.csv (the sidecar REC.json is written next to it)")
     p.add_argument("--seed", type=O.integer, default=0)
-    p.add_argument("--duration", type=O.positive, default=6.0, help="seconds (default 6)")
-    p.add_argument("--rate", type=O.positive, default=200.0, help="sample rate [Hz] (default 200)")
+    p.add_argument("--duration", type=O.positive, default=None,
+                   help="seconds (default 6, or the excitation's)")
+    p.add_argument("--rate", type=O.positive, default=None,
+                   help="sample rate [Hz] (default 200, or the excitation's)")
     p.add_argument("--candidates", type=O.nonnegative_int, default=6, help="random trajectories to choose from (0: one, not scored)")
     p.add_argument("--voltage-noise", type=O.nonnegative, default=0.05, help="std of the logged voltages [V]")
+    p.add_argument("--controller-period", type=O.positive, default=None, metavar="S",
+                   help="a sampled-data PID at this period [s] (zero-order hold, quantized encoders, "
+                        "speed by backward difference); it must divide the sample period. Default: "
+                        "a continuous PID")
+    p.add_argument("--delay", type=int, choices=(0, 1), default=0,
+                   help="controller periods between measuring and applying (sampled-data PID only)")
+    p.add_argument("--excitation", default=None, metavar="EXC.csv",
+                   help="the experiment of `robotau design` (its sidecar EXC.json next to it) instead "
+                        "of random trajectories; its duration and rate unless given")
     p.set_defaults(func=cmd_record)
 
     p = subparsers.add_parser(
@@ -74,13 +85,27 @@ def cmd_record(args):
     if Path(args.out).suffix.lower() != ".csv":
         raise CLIError(f"--out {args.out}: expected a .csv path (the sidecar gets the same stem, .json)")
     p = load_params(args.params, base=args.preset)
-    opts = RecordOptions(duration=args.duration, sample_rate=args.rate, candidates=args.candidates,
-                         voltage_noise_std=args.voltage_noise,
+    if args.delay and args.controller_period is None:
+        raise CLIError("--delay needs --controller-period (a continuous controller has no sample delay)")
+    timing = {"duration": args.duration or 6.0, "sample_rate": args.rate or 200.0}
+    exc, protect = None, [args.params]
+    if args.excitation is not None:
+        from identification.experiment import load_experiment
+
+        exc, exc_meta = load_experiment(args.excitation)
+        protect += [args.excitation, str(Path(args.excitation).with_suffix(".json"))]
+        timing = {"duration": args.duration or exc_meta["duration_s"],
+                  "sample_rate": args.rate or exc_meta["sample_rate_hz"]}
+        if args.controller_period is None and exc_meta.get("controller_period_s"):
+            args.controller_period = exc_meta["controller_period_s"]
+    opts = RecordOptions(**timing, candidates=args.candidates,
+                         voltage_noise_std=args.voltage_noise, controller_period=args.controller_period,
+                         delay=args.delay, excitation=exc,
                          extra={"true_params": str(args.params)})
     cols, meta = synthesize(p, seed=args.seed, opts=opts,
                             progress=lambda e: log(f"record: candidate {e}"))
-    csv, side = save_recording(args.out, cols, meta, protect=[args.params])
-    sel = meta["excitation"]["selected"]
+    csv, side = save_recording(args.out, cols, meta, protect=protect)
+    sel = meta["excitation"].get("selected", {})
     obj = {"recording": str(csv), "sidecar": str(side), "n_samples": int(len(cols["t"])),
            "sample_rate_hz": meta["sample_rate_hz"], "duration_s": float(cols["t"][-1]),
            "excitation_cond": sel.get("cond"), "saturated_fraction": sel["saturated_fraction"], "synthetic": True}
@@ -106,7 +131,13 @@ def cmd_identify(args):
         std = f"{g['rel_std_pct']:.3g} %" if g["rel_std_pct"] is not None else "inf"
         lines.append(f"  {name:12s} {g['value']:.6g} (initial {g['initial']:.4g}, std {std}) {mark}")
     lines.append("fit, relative error %: " + ", ".join(f"{k} {v:.3g}" for k, v in res["fit"]["rel_err_pct"].items()))
-    summary = {k: res[k] for k in ("converged", "iterations", "wall_time_s", "identifiable")}
+    lines.append("starts, final cost: " + ", ".join(
+        f"{s['start']}: " + ("failed" if s["final_cost"] is None else f"{s['final_cost']:.6g}")
+        + ("" if s["converged"] else " (not converged)")
+        + (" best" if s["start"] == res["best_start"] else "") for s in res["starts"]))
+    lines += [f"warning: {w}" for w in res["warnings"]]
+    summary = {k: res[k] for k in ("converged", "iterations", "wall_time_s", "identifiable", "warnings")}
+    summary["starts"] = [{k: s[k] for k in ("start", "final_cost", "converged", "iterations")} for s in res["starts"]]
     summary.update(out=args.out, fit=res["fit"], unidentifiable=[u["names"] for u in res["unidentifiable"]])
     emit(args, summary, "\n".join(lines))
     return 0
