@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "dynamics",     # simulate, poles, figure22
     "control",      # place, tune, track
     "identify",     # record, identify, validate
+    "experiment",   # design
     "emps",         # emps
     "sweep",        # sweep
     "demo",         # demo
@@ -46,7 +47,7 @@ class _Parser(argparse.ArgumentParser):
 # (checked for every command before it starts, :func:`identification.io.check_outputs`).
 OUTPUT_OPTIONS = ("out",)
 FIGURE_OPTIONS = ("plot",)
-INPUT_OPTIONS = ("recording", "input", "params", "init", "gains")
+INPUT_OPTIONS = ("recording", "input", "params", "init", "gains", "excitation")
 FIGURE_COMMANDS = ("figure22", "workspace")          # whose --out is a figure
 DIRECTORY_OPTIONS = ("plot_dir",)                    # folders of figures
 
@@ -61,12 +62,12 @@ def _check_files(args) -> None:
 
     inputs = given(INPUT_OPTIONS)
     # a recording's sidecar (same stem, .json) is an input too
-    inputs += [Path(q).with_suffix(".json") for q in given(("recording",)) if Path(q).name]
+    inputs += [Path(q).with_suffix(".json") for q in given(("recording", "excitation")) if Path(q).name]
     outputs = given(OUTPUT_OPTIONS) if args.command != "demo" else []    # demo: a folder
     figures = given(FIGURE_OPTIONS) if args.command != "emps" else []     # emps: a folder
     if args.command in FIGURE_COMMANDS:
         figures, outputs = figures + outputs, []
-    if args.command == "record":                      # REC.csv and its sidecar REC.json
+    if args.command in ("record", "design"):          # REC.csv and its sidecar REC.json
         outputs += [Path(q).with_suffix(".json") for q in outputs]
     check_outputs(outputs, inputs, figures=figures)
     for d in given(DIRECTORY_OPTIONS) + (given(("plot",)) if args.command == "emps" else []):

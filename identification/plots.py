@@ -251,3 +251,58 @@ def plot_figure22(f: dict, path) -> None:
     atomic_savefig(fig, path)
     plt.close(fig)
 
+
+
+def plot_experiment(path, res: dict) -> None:
+    """``robotau design``: one period of the reference and the added voltage, the spectrum of the
+    applied voltage against the closed loop's modes, and the Cramér–Rao relative std of every
+    group before and after the design."""
+    plt = pyplot()
+    t, y = res["t"], res["outputs"]
+    period = res["trajectory"].period
+    one = t <= period
+    q, _ = res["trajectory"](t[one])
+    fig, ax = plt.subplots(2, 2, figsize=(14, 9))
+    for k, name in enumerate(("theta [rad]", "r [m]", "z [m]")):
+        ax[0, 0].plot(t[one], q[:, k] - q[0, k], label=f"{name} − start")
+    ax[0, 0].set(xlabel="t [s]", ylabel="reference − start", title="reference, one period")
+    ax[0, 0].legend(fontsize=8)
+    volt = res["experiment"].voltage
+    if volt is not None:
+        u = volt(t[one])
+        for k, j in enumerate("bhv"):
+            ax[0, 1].plot(t[one], u[:, k], lw=0.6, label=f"u_exc_{j}")
+        ax[0, 1].set(xlabel="t [s]", ylabel="V", title="voltage added on each drive, one period")
+        ax[0, 1].legend(fontsize=8)
+    else:
+        ax[0, 1].set_axis_off()
+    fs = 1.0 / float(t[1] - t[0])
+    u_all = y[:, 6:9]
+    f = np.fft.rfftfreq(u_all.shape[0], 1.0 / fs)
+    for k, j in enumerate("bhv"):
+        spec = np.abs(np.fft.rfft(u_all[:, k] - u_all[:, k].mean())) * 2 / u_all.shape[0]
+        ax[1, 0].loglog(f[1:], spec[1:] + 1e-12, lw=0.6, label=f"u_{j} (applied)")
+    for m in res.get("modes_hz", []):
+        ax[1, 0].axvline(m, color="k", lw=0.5, ls=":")
+    ax[1, 0].set(xlabel="frequency [Hz] (dotted: closed-loop modes)", ylabel="V",
+                 title="spectrum of the applied voltage")
+    ax[1, 0].legend(fontsize=8)
+    names = res["names"]
+    x = np.arange(len(names))
+    cap = 1e4
+    before = np.minimum(100 * np.asarray(res["before"]), cap)
+    after = np.minimum(100 * np.asarray(res["after"]), cap)
+    ax[1, 1].bar(x - 0.2, before, 0.4, label="before (starting excitation)")
+    ax[1, 1].bar(x + 0.2, after, 0.4, label="after (designed)")
+    ax[1, 1].axhline(2.0, color="r", lw=0.8, label="2 %")
+    ax[1, 1].set_yscale("log")
+    ax[1, 1].set_xticks(x)
+    ax[1, 1].set_xticklabels(names, rotation=90, fontsize=7)
+    ax[1, 1].set(ylabel="Cramér–Rao relative std [%]", title="predicted std per group")
+    ax[1, 1].legend(fontsize=8)
+    fig.suptitle(f"designed experiment: {t[-1]:g} s at {fs:g} Hz")
+    fig.tight_layout()
+    try:
+        atomic_savefig(fig, path)
+    finally:
+        plt.close(fig)

@@ -10,6 +10,8 @@ Format
 ``theta, r, z``          link positions [rad, m, m] (any of them; link-side sensors)
 ``theta_mb/_mh/_mv``     motor encoders, motor side [rad] (any of them)
 ``theta_ref/r_ref/z_ref``  link references [rad, m, m] (all three, closed-loop recordings)
+``u_exc_b/_h/_v``        voltage added to the controller's output before the limit [V] (all
+                         three or none; sampled-data controllers)
 =======================  =====================================================================
 
 At least one measured position (link or motor) is required; no other column is accepted
@@ -53,8 +55,9 @@ U_COLS = ("u_b", "u_h", "u_v")
 LINK_COLS = ("theta", "r", "z")
 MOTOR_COLS = ("theta_mb", "theta_mh", "theta_mv")
 REF_COLS = ("theta_ref", "r_ref", "z_ref")
+EXC_COLS = ("u_exc_b", "u_exc_h", "u_exc_v")   # voltage the drive adds to its controller's output
 MEASURED_COLS = MOTOR_COLS + LINK_COLS
-ALL_COLS = ("t",) + U_COLS + LINK_COLS + MOTOR_COLS + REF_COLS
+ALL_COLS = ("t",) + U_COLS + LINK_COLS + MOTOR_COLS + REF_COLS + EXC_COLS
 CONTROLLER_TYPES = ("PID", "PD")
 
 OUTPUTS = MOTOR_COLS + LINK_COLS + U_COLS   # the signals a closed-loop replay predicts
@@ -133,7 +136,7 @@ def load_recording(path: str | os.PathLike, *, require_sidecar: bool = True) -> 
     """
     path = Path(path)
     cols = read_table(path, required=("t",) + U_COLS,
-                      optional=LINK_COLS + MOTOR_COLS + REF_COLS, allow_other=False)
+                      optional=LINK_COLS + MOTOR_COLS + REF_COLS + EXC_COLS, allow_other=False)
     t = cols["t"]
     if not any(c in cols for c in MEASURED_COLS):
         raise DataError(f"{path}: no measured position column; need at least one of "
@@ -148,6 +151,10 @@ def load_recording(path: str | os.PathLike, *, require_sidecar: bool = True) -> 
             raise DataError(
                 f"{path}: irregular time step at row {k + 3}: dt = {dt[k]:.6g} s, the median step is "
                 f"{med:.6g} s ({bad.size} irregular step(s)); recordings must have one sample rate")
+    present_exc = [c for c in EXC_COLS if c in cols]
+    if present_exc and len(present_exc) != 3:
+        raise DataError(f"{path}: injected-voltage columns must come as all three {list(EXC_COLS)}; "
+                        f"found only {present_exc}")
     present_refs = [c for c in REF_COLS if c in cols]
     if present_refs and len(present_refs) != 3:
         raise DataError(f"{path}: reference columns must come as all three {list(REF_COLS)}; "
@@ -241,6 +248,10 @@ def _check_sidecar(path: Path, side: Path, cols: dict, meta: dict) -> None:
             if key in ctrl:
                 vec3(ctrl[key], f"controller {key}", str(side))
         _check_timing(side, ctrl, t)
+        if any(c in cols for c in EXC_COLS) and ctrl.get("sample_period_s") is None:
+            raise DataError(f"{side}: {path.name} has injected-voltage columns {list(EXC_COLS)}, "
+                            "which a sampled-data controller adds to its output; the sidecar's "
+                            "controller has no sample_period_s")
         if ctrl["type"] == "PD" and any(v != 0 for v in vec3(ctrl.get("ki", 0.0), "ki", str(side))):
             raise DataError(f"{side}: controller type PD with non-zero ki")
         missing = [c for c in REF_COLS if c not in cols]

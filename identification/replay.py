@@ -26,7 +26,7 @@ from robotau_jax.references import AbstractReference, SampledReference
 from robotau_jax.simulate import simulate
 
 from .io import DataError
-from .recording import REF_COLS, Recording, vec3
+from .recording import EXC_COLS, REF_COLS, Recording, vec3
 
 # Sample-aligned fixed steps (:func:`closed_loop_fixed`): RK4 substeps per sample, as many as
 # make dt·|λ|max ≤ H_LAMBDA for the fastest closed-loop mode at the start (9 on the shipped
@@ -61,6 +61,7 @@ class LoopSetup(eqx.Module):
     u_ff: jax.Array
     umax: jax.Array
     ratio: jax.Array | None = None              # encoder → link units; None: the params' nominal
+    u_exc: jax.Array | None = None              # (n, 3) voltage added to the PID's output (sampled-data)
     cycles: int = eqx.field(static=True, default=0)
     delay: int = eqx.field(static=True, default=0)
 
@@ -90,6 +91,8 @@ def loop_setup(rec: Recording, p: Params) -> LoopSetup:
         u_ff=jnp.asarray(vec3(c.get("u_ff", 0.0), "u_ff", side)), umax=jnp.asarray(umax),
         ratio=(jnp.asarray(vec3(rec.meta["motor_to_link_ratio"], "motor_to_link_ratio", side))
                if "motor_to_link_ratio" in rec.meta else None),
+        u_exc=(jnp.asarray(np.column_stack([rec.columns[k] for k in EXC_COLS]))
+               if EXC_COLS[0] in rec.columns else None),
         **controller_timing(c, float(np.median(np.diff(t))), side))
 
 
@@ -117,7 +120,7 @@ def closed_loop(model, p: Params, setup: LoopSetup, *, adjoint=None, rtol: float
     limited by accuracy rather than by the stability of the belt modes, so the forward-mode
     sensitivities solved on the primal's steps agree with finite differences.
     """
-    if setup.cycles:
+    if setup.cycles or setup.u_exc is not None:
         raise ValueError("closed_loop: a sampled-data controller is replayed by closed_loop_fixed")
     y0, u_hold = static_equilibrium(model, p, setup.ref_q[0])
     ctrl = _pid(p, setup, u_hold - setup.u_ff)
@@ -242,6 +245,7 @@ def _sampled_loop(model, p: Params, setup: LoopSetup, *, n_sub: int, quantum=Non
         e_c = r(t_c) − q_c,   u_raw = kp·e_c + x_c + kd·(ṙ(t_c) − v_c) + u_ff,   u_c = clip(u_raw, ±umax)
         x_{c+1} = x_c + T·(ki·e_c + kaw·(u_c − u_raw))              (forward-Euler integrator, volts)
 
+    (plus the injected voltage ``u_exc`` in ``u_raw``, when the recording has one);
     ``r, ṙ``: the ``*_ref`` columns and their central differences, linear between samples;
     ``Q``: the encoder's quantization (none with ``quantum=None``). The voltage ``u_c`` is held
     (zero-order hold) from ``t_c + delay·T`` for one period; the logged voltage of a sample is
@@ -267,6 +271,8 @@ def _sampled_loop(model, p: Params, setup: LoopSetup, *, n_sub: int, quantum=Non
         q = measure(y)
         e = q_ref - q
         u_raw = setup.kp * e + x + setup.kd * (qd_ref - (q - q_prev) / T) + setup.u_ff
+        if setup.u_exc is not None:
+            u_raw = u_raw + setup.u_exc[k] + frac * (setup.u_exc[k + 1] - setup.u_exc[k])
         u = jnp.clip(u_raw, -setup.umax, setup.umax)
         x = x + T * (setup.ki * e + setup.kaw * (u - u_raw))
         applied = u if setup.delay == 0 else u_pending

@@ -26,7 +26,7 @@ from robotau_jax.models import Lagrange
 from robotau_jax.params import Params
 
 from .parametrization import BASE_GROUPS_UNKNOWN, scale_groups
-from .recording import FORMAT, LINK_COLS, MOTOR_COLS, REF_COLS, U_COLS, noise_sigmas
+from .recording import EXC_COLS, FORMAT, LINK_COLS, MOTOR_COLS, REF_COLS, U_COLS, noise_sigmas
 from .replay import (TRUTH_ATOL, TRUTH_RTOL, LoopSetup, closed_loop, closed_loop_fixed,
                      reference_velocity, substeps)
 
@@ -104,7 +104,7 @@ class RecordOptions:
     excitation_params: Params | None = None      # where the design is evaluated (default: truth)
     controller_period: float | None = None       # sampled-data PID at this period [s]; None: continuous
     delay: int = 0                               # its output applied this many periods late (0 or 1)
-    excitation: FourierTrajectory | None = None  # a designed reference (robotau design) instead of random draws
+    excitation: object | None = None             # a designed experiment.Experiment instead of random draws
     notes: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -126,7 +126,7 @@ def _cycles(opts: RecordOptions) -> int:
 
 
 def _design_setup(p: Params, traj, t: np.ndarray, opts: RecordOptions,
-                  umax: np.ndarray) -> LoopSetup:
+                  umax: np.ndarray, u_exc=None) -> LoopSetup:
     q, _ = traj(t)
     q = _round_like_csv(q)
     return LoopSetup(ts=jnp.asarray(t), ref_q=jnp.asarray(q), ref_qd=jnp.asarray(reference_velocity(t, q)),
@@ -134,6 +134,7 @@ def _design_setup(p: Params, traj, t: np.ndarray, opts: RecordOptions,
                      kd=jnp.asarray(opts.kd, float), kaw=jnp.asarray(opts.kaw, float),
                      u_ff=hold_voltage(p, q[0]), umax=jnp.asarray(umax),
                      ratio=motor_to_link_ratio(p), cycles=_cycles(opts),
+                     u_exc=None if u_exc is None else jnp.asarray(u_exc),
                      delay=int(opts.delay) if opts.controller_period is not None else 0)
 
 
@@ -237,19 +238,27 @@ def synthesize(p_true: Params, *, seed: int = 0, opts: RecordOptions | None = No
             else np.asarray(voltage_limits(p_true), float))
     res = _encoder_resolution(opts)
     sigma = noise_sigmas({"encoder_resolution": res, "voltage_noise_std": opts.voltage_noise_std})
+    u_exc = None
     if opts.excitation is not None:
-        traj = opts.excitation
+        traj = opts.excitation.reference
         entry, tried = {"designed": True}, []
+        if opts.excitation.voltage is not None:
+            if not _cycles(opts):
+                raise ValueError("record: the experiment adds a voltage on the drives, which needs a "
+                                 "sampled-data controller (--controller-period)")
+            u_exc = _round_like_csv(opts.excitation.voltage(t))
     else:
         entry, traj, tried = _choose_excitation(model, opts.excitation_params or p_true, t, opts,
                                                 umax, sigma, rng, progress)
-    setup = _design_setup(p_true, traj, t, opts, umax)
+    setup = _design_setup(p_true, traj, t, opts, umax, u_exc)
     y, ok = _truth_run(model, p_true, setup, res)
     if not bool(ok):
         raise RuntimeError("record: the closed-loop simulation of the true parameters failed")
     if opts.excitation is not None:
         entry["saturated_fraction"] = float(np.mean(np.abs(np.asarray(y)[:, 6:9]) >= umax * (1 - 1e-9)))
     cols = _measure(np.asarray(y), setup, t, res, opts, rng)
+    if u_exc is not None:
+        cols.update({c: u_exc[:, k] for k, c in enumerate(EXC_COLS)})
     controller = {"type": "PID", "kp": list(opts.kp), "ki": list(opts.ki), "kd": list(opts.kd),
                   "kaw": list(opts.kaw),
                   "u_ff": [float(v) for v in np.asarray(setup.u_ff)],
@@ -261,6 +270,8 @@ def synthesize(p_true: Params, *, seed: int = 0, opts: RecordOptions | None = No
     else:
         controller["velocity"] = "exact"
     excitation = traj.to_json()
+    if u_exc is not None:
+        excitation["voltage"] = opts.excitation.voltage.to_json()
     excitation.update({"selected": entry, "candidates": tried,
                        "criterion": "condition number of the noise-scaled sensitivity of the 24 "
                                     "base parameters (smaller is better)"} if opts.excitation is None

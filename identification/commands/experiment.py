@@ -1,0 +1,83 @@
+"""``robotau design``: the experiment that makes the unknown groups identifiable."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from identification.cli import CLIError, emit
+from identification.commands import options as O
+
+
+def register(subparsers, parent):
+    p = subparsers.add_parser(
+        "design", parents=[parent],
+        help="design an identification experiment (reference + drive voltage) by gradient through the closed loop",
+        description="Optimises a Fourier-series reference per joint and, with a sampled-data "
+                    "controller, a multisine voltage added on each drive, for the D-optimal "
+                    "criterion regularised at 2 % relative std of the 24 base groups, under the "
+                    "joint limits (with a margin), speed limits and the voltage limit. Writes "
+                    "EXC.csv (the signals a controller replays) and EXC.json (the series, the "
+                    "predicted Cramer-Rao standard deviation of every group before and after).")
+    p.add_argument("--params", default=None, help="parameters the design is evaluated at, JSON "
+                                                   "{name: value} over --preset (default: --preset)")
+    p.add_argument("--preset", default="thesis_tables")
+    p.add_argument("--out", required=True, help="EXC.csv (its sidecar EXC.json is written next to it)")
+    p.add_argument("--plot", default=None, help="FIG.png: excitation, its spectrum against the modes, "
+                                                "predicted std per group before and after")
+    p.add_argument("--duration", type=O.positive, default=30.0, help="seconds (default 30)")
+    p.add_argument("--rate", type=O.positive, default=1000.0, help="sample rate [Hz] (default 1000)")
+    p.add_argument("--controller-period", type=O.positive, default=None, metavar="S",
+                   help="the sampled-data PID's period [s] (default: one sample)")
+    p.add_argument("--continuous", action="store_true",
+                   help="design for a continuous PID (reference only, no added voltage)")
+    p.add_argument("--no-voltage", action="store_true", help="design the reference only")
+    p.add_argument("--periods", type=O.count, default=15,
+                   help="the experiment repeats its period this many times (default 15); the design "
+                        "is optimised on one period")
+    p.add_argument("--harmonics", type=O.count, default=6, help="Fourier harmonics per joint (default 6)")
+    p.add_argument("--iterations", type=O.count, default=40, help="Adam iterations (default 40)")
+    p.add_argument("--margin", type=O.nonnegative, default=0.05,
+                   help="fraction of each joint's range kept clear of its limits (default 0.05)")
+    p.add_argument("--max-speed", type=O.positive, nargs=3, default=(1.5, 0.4, 0.4),
+                   metavar=("RAD_S", "M_S", "M_S"), help="reference speed limits (default 1.5 0.4 0.4)")
+    p.add_argument("--seed", type=O.integer, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_design)
+
+
+def cmd_design(args):
+    from robotau_jax.params import load_params, preset
+
+    from identification.experiment import DesignOptions, design, save_experiment
+    from identification.plots import plot_experiment
+
+    if Path(args.out).suffix.lower() != ".csv":
+        raise CLIError(f"--out {args.out}: expected a .csv path (the sidecar gets the same stem, .json)")
+    if args.margin >= 0.5:
+        raise CLIError(f"--margin {args.margin:g}: must be below 0.5 (a fraction of each joint's range)")
+    p = load_params(args.params, base=args.preset) if args.params else preset(args.preset)
+    period = None if args.continuous else (args.controller_period or 1.0 / args.rate)
+    samples = args.duration * args.rate
+    O.check_samples(samples, "--duration × --rate")
+    opts = DesignOptions(duration=args.duration, sample_rate=args.rate, controller_period=period,
+                         periods=args.periods, n_harmonics=args.harmonics, iterations=args.iterations,
+                         margin=args.margin, max_speed=tuple(args.max_speed),
+                         voltage=not (args.no_voltage or args.continuous), seed=args.seed)
+    res = design(p, opts, progress=not (args.no_progress or getattr(args, "json", False)))
+    if args.plot:
+        plot_experiment(args.plot, res)
+    csv, side = save_experiment(args.out, res, protect=[args.params] if args.params else [])
+    before = int(sum(b <= 0.02 for b in res["before"]))
+    after = int(sum(a <= 0.02 for a in res["after"]))
+    obj = {"experiment": str(csv), "sidecar": str(side), "wall_time_s": res["wall_s"],
+           "identifiable_before": before, "identifiable_after": after,
+           "predicted_rel_std_pct": {n: (100 * a if a != float("inf") else None)
+                                     for n, a in zip(res["names"], res["after"])},
+           "feasibility": res["feasibility"]}
+    lines = [f"wrote {csv} and {side}: {args.duration:g} s at {args.rate:g} Hz, {res['wall_s']:.0f} s; "
+             f"groups predicted within 2 %: {before} before, {after} after"]
+    for n, b, a in zip(res["names"], res["before"], res["after"]):
+        lines.append(f"  {n:12s} Cramer-Rao std {100 * b:10.3g} % -> {100 * a:10.3g} %"
+                     + ("" if a <= 0.02 else "   (short of 2 %)"))
+    emit(args, obj, "\n".join(lines))
+    return 0
