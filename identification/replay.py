@@ -194,8 +194,9 @@ def closed_loop_fixed(model, p: Params, setup: LoopSetup, *, n_sub: int, quantum
 
     A sampled-data controller (``setup.cycles`` ≥ 1) is replayed by :func:`_sampled_loop`
     instead, with ``n_sub`` RK4 steps per controller period and the voltage held between
-    updates; ``quantum`` (motor-encoder counts in rad, (3,)) quantizes what it measures (for
-    making recordings: a quantized replay has no useful derivatives).
+    updates; ``quantum = (q, offset)`` (motor-encoder count and the encoder's zero within one
+    count, rad, (3,) each) quantizes what it measures (for making recordings: a quantized
+    replay has no useful derivatives).
     """
     if setup.cycles:
         return _sampled_loop(model, p, setup, n_sub=n_sub, quantum=quantum)
@@ -255,13 +256,14 @@ def _sampled_loop(model, p: Params, setup: LoopSetup, *, n_sub: int, quantum=Non
     """
     y0, u_hold = static_equilibrium(model, p, setup.ref_q[0])
     ratio = motor_to_link_ratio(p) if setup.ratio is None else setup.ratio
-    ts, nc, ny = setup.ts, setup.cycles, model.n_y
+    ts, nc = setup.ts, setup.cycles
     motor = jnp.array(MOTOR)
 
     def measure(y):
         th = y[motor]
         if quantum is not None:
-            th = jnp.round(th / quantum) * quantum
+            q, off = quantum
+            th = jnp.round((th + off) / q) * q - off
         return th / ratio
 
     def control(c, y, k, frac, T):

@@ -138,14 +138,14 @@ def _design_setup(p: Params, traj, t: np.ndarray, opts: RecordOptions,
                      delay=int(opts.delay) if opts.controller_period is not None else 0)
 
 
-def _truth_run(model, p: Params, setup: LoopSetup, res: dict):
+def _truth_run(model, p: Params, setup: LoopSetup, res: dict, offsets: dict):
     """The recorded run: the adaptive solve at the truth's tolerances for a continuous PID; for
     a sampled-data PID, its exact discrete loop on quantized encoders, RK4 at four times the
     substeps identification uses."""
     if not setup.cycles:
         return jax.jit(lambda pp, s: closed_loop(model, pp, s, rtol=TRUTH_RTOL, atol=TRUTH_ATOL,
                                                   max_steps=2_000_000))(p, setup)
-    quantum = jnp.asarray([res[c] for c in MOTOR_COLS])
+    quantum = (jnp.asarray([res[c] for c in MOTOR_COLS]), jnp.asarray([offsets[c] for c in MOTOR_COLS]))
     n_sub = 4 * substeps(model, p, setup)
     return jax.jit(lambda pp, s: closed_loop_fixed(model, pp, s, n_sub=n_sub, quantum=quantum))(p, setup)
 
@@ -206,15 +206,16 @@ def _choose_excitation(model, p_design: Params, t, opts: RecordOptions, umax, si
     return best[0], best[1], tried
 
 
-def _measure(y: np.ndarray, setup: LoopSetup, t, res: dict, opts: RecordOptions, rng) -> dict:
+def _measure(y: np.ndarray, setup: LoopSetup, t, res: dict, offsets: dict, opts: RecordOptions,
+             rng) -> dict:
     """What the sensors log: quantized encoders, voltages with ADC noise, the references."""
     cols: dict[str, np.ndarray] = {"t": t}
     for k, c in enumerate(U_COLS):
         cols[c] = y[:, 6 + k] + opts.voltage_noise_std * rng.normal(size=t.size)
     for k, c in enumerate(LINK_COLS):
-        cols[c] = np.round(y[:, 3 + k] / res[c]) * res[c]
+        cols[c] = np.round((y[:, 3 + k] + offsets[c]) / res[c]) * res[c] - offsets[c]
     for k, c in enumerate(MOTOR_COLS):
-        cols[c] = np.round(y[:, k] / res[c]) * res[c]
+        cols[c] = np.round((y[:, k] + offsets[c]) / res[c]) * res[c] - offsets[c]
     for k, c in enumerate(REF_COLS):
         cols[c] = np.asarray(setup.ref_q)[:, k]
     return cols
@@ -251,12 +252,18 @@ def synthesize(p_true: Params, *, seed: int = 0, opts: RecordOptions | None = No
         entry, traj, tried = _choose_excitation(model, opts.excitation_params or p_true, t, opts,
                                                 umax, sigma, rng, progress)
     setup = _design_setup(p_true, traj, t, opts, umax, u_exc)
-    y, ok = _truth_run(model, p_true, setup, res)
+    # A drive's encoders have their zero somewhere within a count, so a repeat of the run
+    # quantizes differently (without it every noise seed would see the same quantization
+    # errors). Drawn from their own stream, and only for sampled-data controllers: a continuous
+    # recording of a seed stays what it has always been.
+    off_rng = np.random.default_rng([seed, 7])
+    offsets = {c: float(off_rng.uniform(0.0, q)) if setup.cycles else 0.0 for c, q in res.items()}
+    y, ok = _truth_run(model, p_true, setup, res, offsets)
     if not bool(ok):
         raise RuntimeError("record: the closed-loop simulation of the true parameters failed")
     if opts.excitation is not None:
         entry["saturated_fraction"] = float(np.mean(np.abs(np.asarray(y)[:, 6:9]) >= umax * (1 - 1e-9)))
-    cols = _measure(np.asarray(y), setup, t, res, opts, rng)
+    cols = _measure(np.asarray(y), setup, t, res, offsets, opts, rng)
     if u_exc is not None:
         cols.update({c: u_exc[:, k] for k, c in enumerate(EXC_COLS)})
     controller = {"type": "PID", "kp": list(opts.kp), "ki": list(opts.ki), "kd": list(opts.kd),

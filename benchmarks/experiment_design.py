@@ -1,0 +1,156 @@
+"""Design → record → identify on truths the design never saw, and the Cramér–Rao bound against
+the spread of estimates over noise seeds.
+
+    python benchmarks/experiment_design.py [--duration 30] [--rate 1000] [--truths 2] [--seeds 10]
+                                           [--json-out benchmarks/experiment_design.json]
+
+1. ``robotau design``'s computation (:func:`identification.experiment.design`) at the shipped
+   truth (``data/robotau_synthetic_01_true_params.json``): the experiment, timed.
+2. For each of ``--truths`` new truths (all 33 unknowns of the shipped truth multiplied by
+   log-uniform factors in [0.5, 2], numpy seed 100 + k): a recording of that experiment with a
+   sampled-data PID at the sample rate on quantized encoders (``record --excitation``,
+   ``--controller-period 1/rate``), identified by ``identify`` from a start whose 24 groups are
+   off by log-uniform factors in [1/3, 3] (one start, timed). Reported: the groups within 2 %
+   relative σ, each one's error against its truth in % and in σ.
+3. For the first truth: ``--seeds`` recordings differing only in the noise seed, each
+   identified from the truth; the standard deviation of the estimates of every identifiable
+   group against its Cramér–Rao bound at that truth (the ratio should lie in [1/1.5, 1.5]).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from identification.experiment import (TARGET_REL_STD, DesignOptions, _Design, crb, design,  # noqa: E402
+                                       save_experiment)
+from identification.identify import identify  # noqa: E402
+from identification.parametrization import BASE_GROUPS_UNKNOWN, group_name  # noqa: E402
+from identification.recording import save_recording  # noqa: E402
+from identification.synthesis import RecordOptions, synthesize  # noqa: E402
+from robotau_jax.params import UNKNOWN_NAMES, load_params  # noqa: E402
+
+TRUTH = ROOT / "data" / "robotau_synthetic_01_true_params.json"
+
+
+def new_truth(base, seed: int):
+    rng = np.random.default_rng(seed)
+    f = np.exp(rng.uniform(math.log(0.5), math.log(2.0), len(UNKNOWN_NAMES)))
+    return base.replace(**{n: getattr(base, n) * fk for n, fk in zip(UNKNOWN_NAMES, f)})
+
+
+def group_values(p) -> np.ndarray:
+    return np.array([sum(float(getattr(p, n)) for n in g) for g in BASE_GROUPS_UNKNOWN])
+
+
+def start_from(p, seed: int):
+    rng = np.random.default_rng(seed)
+    f = np.exp(rng.uniform(-math.log(3.0), math.log(3.0), len(BASE_GROUPS_UNKNOWN)))
+    return p.replace(**{n: getattr(p, n) * fk for g, fk in zip(BASE_GROUPS_UNKNOWN, f) for n in g})
+
+
+def record(p, exp, opts: DesignOptions, seed: int, path: Path):
+    ro = RecordOptions(duration=opts.duration, sample_rate=opts.sample_rate,
+                       controller_period=opts.controller_period, excitation=exp)
+    cols, meta = synthesize(p, seed=seed, opts=ro)
+    save_recording(path, cols, meta)
+    return path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--periods", type=int, default=15)
+    ap.add_argument("--iterations", type=int, default=40)
+    ap.add_argument("--truths", type=int, default=2)
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--starts", type=int, default=4, help="identify's starts (the first at the perturbed guess)")
+    ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "experiment_design.json"))
+    a = ap.parse_args(argv)
+    res: dict = {"command": "python benchmarks/experiment_design.py " + " ".join(argv or sys.argv[1:]),
+                 "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"}
+    shipped = load_params(TRUTH)
+    opts = DesignOptions(duration=a.duration, sample_rate=a.rate, controller_period=1.0 / a.rate,
+                         periods=a.periods, iterations=a.iterations)
+    d = design(shipped, opts, progress=True)
+    names = d["names"]
+    res["design"] = {"wall_s": d["wall_s"], "feasibility": d["feasibility"],
+                     "predicted_rel_std_pct": dict(zip(names, (100 * d["after"]).tolist())),
+                     "before_rel_std_pct": dict(zip(names, (100 * d["before"]).tolist())),
+                     "identifiable_predicted": int(np.sum(d["after"] <= TARGET_REL_STD))}
+    print(f"design: {d['wall_s']:.0f} s, predicted within 2 %: {res['design']['identifiable_predicted']}/24",
+          flush=True)
+    tmp = Path(tempfile.mkdtemp(prefix="robotau-design-"))
+    exc_csv, _ = save_experiment(tmp / "exc.csv", d)
+    exp = d["experiment"]
+    res["truths"] = []
+    for k in range(a.truths):
+        p_true = new_truth(shipped, 100 + k)
+        csv = record(p_true, exp, opts, seed=200 + k, path=tmp / f"rec{k}.csv")
+        t0 = time.perf_counter()
+        out = identify(csv, estimate="unknown", init=start_from(p_true, 300 + k), n_starts=a.starts,
+                       progress=False)
+        wall = time.perf_counter() - t0
+        truth_g = group_values(p_true)
+        rows = {}
+        for i, n in enumerate(names):
+            g = out["groups"][n]
+            err = 100 * (g["value"] / truth_g[i] - 1)
+            z = (g["value"] - truth_g[i]) / g["std"] if g["std"] else None
+            rows[n] = {"rel_std_pct": g["rel_std_pct"], "error_pct": err, "error_sigma": z}
+        ident = [n for n in names if rows[n]["rel_std_pct"] is not None and rows[n]["rel_std_pct"] <= 100 * TARGET_REL_STD]
+        entry = {"truth_seed": 100 + k, "identify_wall_s": wall, "iterations": out["iterations"],
+                 "converged": out["converged"], "sigma_hat": out["fit"]["sigma_hat"],
+                 "warnings": out["warnings"], "within_2pct": ident, "n_within_2pct": len(ident),
+                 "worst_error_pct": max(abs(rows[n]["error_pct"]) for n in ident) if ident else None,
+                 "worst_error_sigma": max(abs(rows[n]["error_sigma"]) for n in ident) if ident else None,
+                 "groups": rows}
+        res["truths"].append(entry)
+        print(f"truth {k}: {len(ident)}/24 within 2 %, worst error {entry['worst_error_pct']:.3g} % / "
+              f"{entry['worst_error_sigma']:.3g} sigma, identify {wall:.0f} s ({out['iterations']} iterations), "
+              f"sigma_hat {out['fit']['sigma_hat']:.3f}", flush=True)
+    if a.seeds > 1:
+        p_true = new_truth(shipped, 100)
+        dd = _Design(p_true, opts, np.arange(int(round(a.duration * a.rate)) + 1) / a.rate)
+        import jax.numpy as jnp
+
+        v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
+        F, _ = jax.jit(dd.fisher)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
+        bound = crb(np.asarray(F))
+        est = []
+        for s in range(a.seeds):
+            csv = record(p_true, exp, opts, seed=500 + s, path=tmp / f"seed{s}.csv")
+            out = identify(csv, estimate="unknown", init=p_true, n_starts=1, progress=False)
+            est.append([math.log(out["groups"][n]["value"]) for n in names])
+            print(f"seed {s}: {out['iterations']} iterations", flush=True)
+        spread = np.std(np.asarray(est), axis=0, ddof=1)
+        ratio = {n: float(spread[i] / bound[i]) for i, n in enumerate(names) if bound[i] <= TARGET_REL_STD}
+        res["crb_check"] = {"seeds": a.seeds, "spread_over_crb": ratio,
+                            "crb_rel_std_pct": dict(zip(names, (100 * bound).tolist())),
+                            "spread_rel_std_pct": dict(zip(names, (100 * spread).tolist())),
+                            "within_1.5": all(1 / 1.5 <= r <= 1.5 for r in ratio.values())}
+        print(f"CRB check: spread/CRB in [{min(ratio.values()):.2f}, {max(ratio.values()):.2f}] over "
+              f"{len(ratio)} groups", flush=True)
+    Path(a.json_out).write_text(json.dumps(res, indent=1, default=float) + "\n")
+    print(f"wrote {a.json_out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
