@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 from identification.experiment import (TARGET_REL_STD, DesignOptions, _Design, crb, design,  # noqa: E402
                                        save_experiment)
 from identification.identify import identify  # noqa: E402
-from identification.parametrization import BASE_GROUPS_UNKNOWN, group_name  # noqa: E402
+from identification.parametrization import BASE_GROUPS_UNKNOWN  # noqa: E402
 from identification.recording import save_recording  # noqa: E402
 from identification.synthesis import RecordOptions, synthesize  # noqa: E402
 from robotau_jax.params import UNKNOWN_NAMES, load_params  # noqa: E402
@@ -66,10 +66,42 @@ def start_from(p, seed: int):
 
 def record(p, exp, opts: DesignOptions, seed: int, path: Path):
     ro = RecordOptions(duration=opts.duration, sample_rate=opts.sample_rate,
-                       controller_period=opts.controller_period, excitation=exp)
+                       controller_period=opts.controller_period, excitation=exp,
+                       motor_counts_per_rev=opts.record.motor_counts_per_rev)
     cols, meta = synthesize(p, seed=seed, opts=ro)
     save_recording(path, cols, meta)
     return path
+
+
+def limits(p, opts: DesignOptions, exp, names) -> dict:
+    """The Cramér–Rao relative σ [%] of the groups the designed experiment leaves above 2 %, at
+    the design point, as recorded and with one resource changed: the duration ×4 (the
+    information of a periodic experiment grows with its periods), encoders 4× finer (motor and
+    link; the controller's quantization jitter shrinks with them), ADC noise on the voltages
+    ÷4. From the Fisher matrix split by signal (identification.experiment._Design.fisher_blocks)."""
+    import jax.numpy as jnp
+
+    from identification.recording import OUTPUTS, U_COLS
+
+    dd = _Design(p, opts, np.arange(int(round(opts.duration * opts.sample_rate)) + 1) / opts.sample_rate)
+    v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
+    B = np.asarray(jax.jit(dd.fisher_blocks)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v))
+    sig = np.asarray(dd.sigma)
+    adc = opts.record.voltage_noise_std
+    jitter = np.array([max(sig[OUTPUTS.index(c)] ** 2 - adc ** 2, 0.0) for c in U_COLS])
+    is_u = np.array([c in U_COLS for c in OUTPUTS])
+
+    def bound(enc=1.0, adc_f=1.0):
+        new = sig.copy()
+        new[~is_u] = sig[~is_u] / enc
+        new[is_u] = np.sqrt((adc * adc_f) ** 2 + jitter / enc ** 2)
+        return crb(np.einsum("s,sij->ij", (sig / new) ** 2, B))
+
+    base = bound()
+    cases = {"as designed": base, "duration x4": base / 2.0, "encoders /4": bound(enc=4.0),
+             "voltage noise /4": bound(adc_f=0.25), "all three": bound(enc=4.0, adc_f=0.25) / 2.0}
+    return {n: {k: float(100 * c[i]) for k, c in cases.items()}
+            for i, n in enumerate(names) if base[i] > TARGET_REL_STD}
 
 
 def main(argv=None) -> int:
@@ -79,15 +111,20 @@ def main(argv=None) -> int:
     ap.add_argument("--periods", type=int, default=15)
     ap.add_argument("--iterations", type=int, default=40)
     ap.add_argument("--truths", type=int, default=2)
+    ap.add_argument("--motor-counts", type=int, default=8192, help="motor encoder counts per revolution")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--starts", type=int, default=4, help="identify's starts (the first at the perturbed guess)")
+    ap.add_argument("--limits", action="store_true",
+                    help="also: what would bring the groups short of 2 %% there (CRB with 4x the "
+                         "duration, 4x finer encoders, 4x less voltage noise)")
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "experiment_design.json"))
     a = ap.parse_args(argv)
     res: dict = {"command": "python benchmarks/experiment_design.py " + " ".join(argv or sys.argv[1:]),
                  "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"}
     shipped = load_params(TRUTH)
     opts = DesignOptions(duration=a.duration, sample_rate=a.rate, controller_period=1.0 / a.rate,
-                         periods=a.periods, iterations=a.iterations)
+                         periods=a.periods, iterations=a.iterations,
+                         record=RecordOptions(motor_counts_per_rev=a.motor_counts))
     d = design(shipped, opts, progress=True)
     names = d["names"]
     res["design"] = {"wall_s": d["wall_s"], "feasibility": d["feasibility"],
@@ -147,6 +184,10 @@ def main(argv=None) -> int:
                             "within_1.5": all(1 / 1.5 <= r <= 1.5 for r in ratio.values())}
         print(f"CRB check: spread/CRB in [{min(ratio.values()):.2f}, {max(ratio.values()):.2f}] over "
               f"{len(ratio)} groups", flush=True)
+    if a.limits:
+        res["limits"] = limits(shipped, opts, exp, names)
+        for n, row in res["limits"].items():
+            print(f"limit {n:10s} " + "  ".join(f"{k} {v:.3g} %" for k, v in row.items()), flush=True)
     Path(a.json_out).write_text(json.dumps(res, indent=1, default=float) + "\n")
     print(f"wrote {a.json_out}")
     return 0

@@ -89,6 +89,15 @@ def main(argv=None) -> int:
     res["residual_and_jacobian_s"] = timed(jax.jit(lambda zz: lm.residual_and_jacobian(fn, zz, None)), z)
     step = jax.jit(lambda zz, s: lm.step(fn, zz, s, None))
     res["lm_iteration_s"] = timed(step, z, lm.init(z))
+    # the fixed-step replay's own error: residuals against 60 substeps per sample, at the truth
+    truth = load_params(TRUTH)
+    fine = np.asarray(Problem(rec, truth, prob.groups, n_sub=60).primal_residual(z))
+    chosen = Problem(rec, truth, prob.groups)
+    d = np.asarray(chosen.primal_residual(z)) - fine
+    res["replay_error_in_sigma"] = {"substeps": chosen.n_sub, "max": float(np.max(np.abs(d))),
+                                    "rms": float(np.sqrt(np.mean(d ** 2))),
+                                    # a bound on the estimates' shift, jointly in σ units: ‖Δr‖
+                                    "estimate_shift_bound": float(np.linalg.norm(d))}
     adaptive = Problem(rec, p0, prob.groups, rtol=1e-8, atol=1e-10)
     res["adaptive_diffrax_jacobian_s"] = timed(lambda zz: adaptive.jacobian(zz), z, repeat=1)
     t = time.perf_counter()

@@ -55,3 +55,49 @@ def identify_shipped(out_dir, *, quick: bool = True) -> dict:
             "fit_rel_err_pct": res["fit"]["rel_err_pct"], "sigma_hat": res["fit"]["sigma_hat"],
             "converged": res["converged"], "iterations": res["iterations"],
             "wall_time_s": res["wall_time_s"]}
+
+
+def design_record_identify(out_dir, design_at=None, *, duration: float = 6.0, rate: float = 1000.0,
+                           seed: int = 11) -> dict:
+    """An identification experiment designed, recorded and identified: ``robotau design`` at
+    ``design_at`` (a parameter file, e.g. the result of :func:`identify_shipped`; default the
+    shipped truth), ``robotau record --excitation`` of the shipped truth with a sampled-data
+    PID at the sample rate (noise seed ``seed``), ``robotau identify`` of that recording from
+    the design point. Writes ``experiment.csv/.json/.png``, ``experiment_recording.csv/.json``,
+    ``experiment_result.json`` and ``experiment_identify.png``; returns the predicted and the
+    achieved relative σ per group."""
+    from .experiment import TARGET_REL_STD, DesignOptions, design, save_experiment
+    from .plots import plot_experiment
+    from .recording import save_recording
+    from .synthesis import RecordOptions, synthesize
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    p_design = load_params(design_at if design_at is not None else SHIPPED_TRUTH)
+    opts = DesignOptions(duration=duration, sample_rate=rate, controller_period=1.0 / rate,
+                         periods=3, iterations=15)
+    d = design(p_design, opts)
+    plot_experiment(out_dir / "experiment.png", d)
+    save_experiment(out_dir / "experiment.csv", d)
+    truth_p = load_params(SHIPPED_TRUTH)
+    cols, meta = synthesize(truth_p, seed=seed, opts=RecordOptions(
+        duration=duration, sample_rate=rate, controller_period=1.0 / rate, excitation=d["experiment"],
+        extra={"true_params": SHIPPED_TRUTH.name}))
+    rec = out_dir / "experiment_recording.csv"
+    save_recording(rec, cols, meta)
+    res = identify(rec, estimate="unknown", init=p_design, out=out_dir / "experiment_result.json",
+                   plot=out_dir / "experiment_identify.png", n_starts=1, progress=True)
+    got = {n: g["rel_std_pct"] for n, g in res["groups"].items()}
+    ratio = {}
+    for name in res["identifiable"]:
+        g = res["groups"][name]
+        ratio[name] = g["value"] / sum(float(getattr(truth_p, n)) for n in g["members"])
+    return {"files": ["experiment.csv", "experiment.json", "experiment.png", "experiment_recording.csv",
+                      "experiment_result.json", "experiment_identify.png"],
+            "within_2pct_before": int(np.sum(d["before"] <= TARGET_REL_STD)),
+            "within_2pct_predicted": int(np.sum(d["after"] <= TARGET_REL_STD)),
+            "within_2pct_identified": int(sum(v is not None and v <= 100 * TARGET_REL_STD for v in got.values())),
+            "predicted_rel_std_pct": {n: float(100 * a) for n, a in zip(d["names"], d["after"])},
+            "identified_rel_std_pct": got, "estimate_over_truth": ratio,
+            "sigma_hat": res["fit"]["sigma_hat"], "warnings": res["warnings"],
+            "design_s": d["wall_s"], "identify_s": res["wall_time_s"]}

@@ -215,6 +215,18 @@ class _Design:
         (r, y), (cols, _) = jax.vmap(lambda v: jax.jvp(scaled, (z,), (v,)), out_axes=((None, None), 1))(basis)
         return cols.T @ cols, y
 
+    def fisher_blocks(self, a, b, v=None, t=None):
+        """The Fisher matrix split by signal, ``(9, P, P)`` in the order of ``OUTPUTS``: another
+        noise level of signal s scales its block by (σ_s/σ_s')²."""
+        z = jnp.zeros(len(self.groups))
+
+        def scaled(zz):
+            return (self.outputs(zz, a, b, v, t) / self.sigma).ravel()
+
+        cols = jax.vmap(lambda e: jax.jvp(scaled, (z,), (e,))[1], out_axes=1)(jnp.eye(z.shape[0]))
+        cols = cols.reshape(-1, len(OUTPUTS), z.shape[0])
+        return jnp.einsum("nsi,nsj->sij", cols, cols)
+
     def penalty(self, a, b, y):
         q, qd, _ = _fourier(a, b, self.period, self.centre, self.t)
         rng_ = jnp.asarray(self.hi - self.lo)
@@ -360,6 +372,7 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
     meta = {"format": EXPERIMENT_FORMAT, "duration_s": float(o.duration),
             "sample_rate_hz": float(o.sample_rate),
             "controller_period_s": o.controller_period, "periods": int(o.periods),
+            "motor_counts_per_rev": int(o.record.motor_counts_per_rev),
             "reference": res["trajectory"].to_json(),
             "voltage": None if volt is None else volt.to_json(),
             "criterion": f"D-optimal, regularised at {100 * TARGET_REL_STD:g} % relative std: "

@@ -56,8 +56,18 @@ def _identify(outdir: Path, ctx: dict) -> dict:
     from identification.demo import identify_shipped
 
     res = identify_shipped(outdir, quick=True)
+    ctx["identified"] = res["result"]
     res["files"] = [Path(res["result"]).name, Path(res["plot"]).name]
     return res
+
+
+def _experiment(outdir: Path, ctx: dict) -> dict:
+    """Design an experiment at what the identify step found (the shipped truth if it did not
+    run), record it with a 1 kHz sampled-data PID, identify it: the belts the smooth shipped
+    recording could not determine."""
+    from identification.demo import design_record_identify
+
+    return design_record_identify(outdir, ctx.get("identified"))
 
 
 STEPS: list[Step] = [
@@ -65,6 +75,7 @@ STEPS: list[Step] = [
     Step("line", _reference("line")),
     Step("arc", _reference("arc")),
     Step("identify", _identify),
+    Step("experiment", _experiment),
 ]
 
 
@@ -97,10 +108,12 @@ def register(subparsers, parent) -> None:
     sp = subparsers.add_parser(
         "demo", parents=[parent], help="run the showcase steps and write their files",
         description="Write the workspace figure and the thesis's line and arc references "
-                    "(CSV + figure), then identify the shipped synthetic recording "
-                    "(result JSON + figure), all into one folder, and print a summary.")
+                    "(CSV + figure), identify the shipped synthetic recording (result JSON + "
+                    "figure), then design an experiment at that result, record it with a 1 kHz "
+                    "sampled-data PID and identify it (experiment, recording, result, figures), "
+                    "all into one folder, and print a summary.")
     sp.add_argument("--out", default="robotau_demo", metavar="DIR",
                     help="output folder (default ./robotau_demo)")
     sp.add_argument("--only", metavar="STEP[,STEP]",
-                    help="run only these steps (workspace, line, arc, identify)")
+                    help="run only these steps (workspace, line, arc, identify, experiment)")
     sp.set_defaults(func=_demo)

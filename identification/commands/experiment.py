@@ -40,6 +40,8 @@ def register(subparsers, parent):
                    help="fraction of each joint's range kept clear of its limits (default 0.05)")
     p.add_argument("--max-speed", type=O.positive, nargs=3, default=(1.5, 0.4, 0.4),
                    metavar=("RAD_S", "M_S", "M_S"), help="reference speed limits (default 1.5 0.4 0.4)")
+    p.add_argument("--motor-counts", type=O.count, default=8192,
+                   help="motor encoder counts per revolution of the recording to be made (default 8192)")
     p.add_argument("--seed", type=O.integer, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_design)
@@ -50,6 +52,7 @@ def cmd_design(args):
 
     from identification.experiment import DesignOptions, design, save_experiment
     from identification.plots import plot_experiment
+    from identification.synthesis import RecordOptions
 
     if Path(args.out).suffix.lower() != ".csv":
         raise CLIError(f"--out {args.out}: expected a .csv path (the sidecar gets the same stem, .json)")
@@ -62,7 +65,8 @@ def cmd_design(args):
     opts = DesignOptions(duration=args.duration, sample_rate=args.rate, controller_period=period,
                          periods=args.periods, n_harmonics=args.harmonics, iterations=args.iterations,
                          margin=args.margin, max_speed=tuple(args.max_speed),
-                         voltage=not (args.no_voltage or args.continuous), seed=args.seed)
+                         voltage=not (args.no_voltage or args.continuous), seed=args.seed,
+                         record=RecordOptions(motor_counts_per_rev=args.motor_counts))
     res = design(p, opts, progress=not (args.no_progress or getattr(args, "json", False)))
     if args.plot:
         plot_experiment(args.plot, res)

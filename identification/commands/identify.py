@@ -32,6 +32,9 @@ def register(subparsers, parent):
                         "a continuous PID")
     p.add_argument("--delay", type=int, choices=(0, 1), default=0,
                    help="controller periods between measuring and applying (sampled-data PID only)")
+    p.add_argument("--motor-counts", type=O.count, default=None,
+                   help="motor encoder counts per revolution (default 8192, 2048 lines x 4, or the "
+                        "excitation's)")
     p.add_argument("--excitation", default=None, metavar="EXC.csv",
                    help="the experiment of `robotau design` (its sidecar EXC.json next to it) instead "
                         "of random trajectories; its duration and rate unless given")
@@ -98,9 +101,11 @@ def cmd_record(args):
                   "sample_rate": args.rate or exc_meta["sample_rate_hz"]}
         if args.controller_period is None and exc_meta.get("controller_period_s"):
             args.controller_period = exc_meta["controller_period_s"]
+        if args.motor_counts is None and isinstance(exc_meta.get("motor_counts_per_rev"), int):
+            args.motor_counts = exc_meta["motor_counts_per_rev"]
     opts = RecordOptions(**timing, candidates=args.candidates,
                          voltage_noise_std=args.voltage_noise, controller_period=args.controller_period,
-                         delay=args.delay, excitation=exc,
+                         delay=args.delay, excitation=exc, motor_counts_per_rev=args.motor_counts or 8192,
                          extra={"true_params": str(args.params)})
     cols, meta = synthesize(p, seed=args.seed, opts=opts,
                             progress=lambda e: log(f"record: candidate {e}"))

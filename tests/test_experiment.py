@@ -1,0 +1,124 @@
+"""Sampled-data controllers in recordings, the experiment design and its Cramér–Rao bound."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from identification.experiment import crb
+from identification.identify import Problem, fit_warnings
+from identification.io import DataError
+from identification.recording import load_recording, noise_sigmas
+
+ROOT = Path(__file__).resolve().parents[1]
+TRUTH = ROOT / "data" / "robotau_synthetic_01_true_params.json"
+SHIPPED = ROOT / "data" / "robotau_synthetic_01.csv"
+
+
+def test_crb_of_a_diagonal_and_a_singular_fisher_matrix():
+    np.testing.assert_allclose(crb(np.diag([4.0, 100.0])), [0.5, 0.1])
+    F = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 4.0]])   # groups 0, 1 only as a sum
+    s = crb(F)
+    assert math.isinf(s[0]) and math.isinf(s[1]) and s[2] == pytest.approx(0.5)
+
+
+def test_quantization_jitter_of_a_sampled_pid_is_in_the_voltage_noise():
+    meta = {"encoder_resolution": {"theta_mb": 1e-3, "theta_mh": 1e-3, "theta_mv": 1e-3},
+            "voltage_noise_std": 0.05, "motor_to_link_ratio": [10.0, 100.0, 100.0],
+            "controller": {"kp": [400, 4000, 4000], "kd": [25, 150, 150], "sample_period_s": 1e-3}}
+    s = noise_sigmas(meta, ("u_b", "u_h", "theta_mb"))
+    q = 1e-3 / 10.0
+    assert s[0] == pytest.approx(math.sqrt(0.05 ** 2 + (400 ** 2 + 2 * 25 ** 2 / 1e-6) * q ** 2 / 12))
+    assert s[1] > 0.05 and s[2] == pytest.approx(1e-3 / math.sqrt(12))
+    continuous = dict(meta, controller={"kp": 400, "kd": 25})
+    assert noise_sigmas(continuous, ("u_b",))[0] == pytest.approx(0.05)
+
+
+def test_fit_warnings_name_the_loud_signal_and_the_worse_start():
+    assert fit_warnings(1.02, {"r": 1.0, "u_v": 1.1}, [10.0, 10.5], 0) == []
+    w = fit_warnings(1.3, {"r": 1.0, "u_v": 5.9}, [10.0, 60.0], 0)
+    assert any("u_v" in x and "sigma_hat" in x for x in w)
+    assert any("start 1" in x and "local minimum" in x for x in w)
+
+
+def _with_sidecar(tmp_path, change):
+    src = json.loads(SHIPPED.with_suffix(".json").read_text())
+    change(src)
+    csv = tmp_path / "rec.csv"
+    csv.write_text(SHIPPED.read_text())
+    csv.with_suffix(".json").write_text(json.dumps(src))
+    return csv
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda m: m["controller"].update(sample_period_s=0.003), "must divide"),
+    (lambda m: m["controller"].update(sample_period_s=-1), "positive number"),
+    (lambda m: m["controller"].update(delay_samples=1), "delay_samples"),
+    (lambda m: m["controller"].update(sample_period_s=0.005, delay_samples=2), "delay_samples"),
+    (lambda m: m["controller"].update(velocity="difference"), "velocity"),
+    (lambda m: m["controller"].update(sample_period_s=0.005, velocity="exact"), "velocity"),
+    (lambda m: m.update(motor_to_link_ratio=[36.0, -1.0, 130.0]), "motor_to_link_ratio"),
+])
+def test_sidecar_controller_timing_is_checked(tmp_path, change, message):
+    with pytest.raises(DataError, match=message):
+        load_recording(_with_sidecar(tmp_path, change))
+
+
+def test_injected_voltage_needs_all_three_columns_and_a_sampled_controller(tmp_path):
+    csv = _with_sidecar(tmp_path, lambda m: m.pop("columns", None))
+    lines = csv.read_text().splitlines()
+    head = [i for i, line in enumerate(lines) if not line.startswith("#")][0]
+
+    def write(names):
+        out = lines[:head] + [lines[head] + "".join("," + n for n in names)]
+        out += [line + ",0" * len(names) for line in lines[head + 1:]]
+        csv.write_text("\n".join(out) + "\n")
+
+    write(["u_exc_b", "u_exc_h", "u_exc_v"])
+    with pytest.raises(DataError, match="sample_period_s"):
+        load_recording(csv)
+    write(["u_exc_b", "u_exc_h"])
+    with pytest.raises(DataError, match="all three"):
+        load_recording(csv)
+
+
+def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
+    """``design`` → ``record --excitation`` with a 1 kHz sampled-data PID → the replay of that
+    exact loop explains the recording at its truth, and its Jacobian matches finite
+    differences."""
+    exc = tmp_path / "exc.csv"
+    rc, d = run_cli("design", "--params", str(TRUTH), "--duration", "1", "--rate", "1000",
+                    "--periods", "1", "--iterations", "2", "--harmonics", "2", "--out", str(exc),
+                    "--plot", str(tmp_path / "exc.png"), "--no-progress")
+    assert rc == 0, d
+    side = json.loads(exc.with_suffix(".json").read_text())
+    assert side["format"] == "robotau-experiment/1" and side["voltage"]["type"] == "multisine"
+    assert len(side["predicted"]) == 24 and d["identifiable_after"] == side["identifiable_after"]
+    assert (tmp_path / "exc.png").stat().st_size > 0
+    rec = tmp_path / "rec.csv"
+    rc, r = run_cli("record", "--params", str(TRUTH), "--excitation", str(exc),
+                    "--controller-period", "0.001", "--out", str(rec), "--seed", "4")
+    assert rc == 0, r
+    recording = load_recording(rec)
+    assert recording.meta["controller"]["sample_period_s"] == 0.001
+    assert "u_exc_v" in recording.columns and recording.n == 1001
+    from robotau_jax.params import load_params
+
+    prob = Problem(recording, load_params(TRUTH), [("KT2v",), ("KT1h",), ("Jmv", "Jp1v")])
+    assert prob.setup.cycles == 1 and prob.setup.u_exc is not None
+    z = jnp.array([0.05, -0.1, 0.08])
+    r0 = np.asarray(prob.primal_residual(jnp.zeros(3)))
+    assert np.sqrt(np.mean(r0 ** 2)) < 1.6        # the exact loop, quantization jitter as noise
+    J = np.asarray(jax.jit(jax.jacfwd(lambda zz: prob.residual(zz)))(z))
+    f = jax.jit(lambda zz: prob.residual(zz, forward=False))
+    h = 1e-6
+    for k in range(3):
+        e = jnp.zeros(3).at[k].set(h)
+        fd = (np.asarray(f(z + e)) - np.asarray(f(z - e))) / (2 * h)
+        assert np.linalg.norm(J[:, k] - fd) < 1e-5 * np.linalg.norm(fd), k
