@@ -112,6 +112,7 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=40)
     ap.add_argument("--truths", type=int, default=2)
     ap.add_argument("--motor-counts", type=int, default=8192, help="motor encoder counts per revolution")
+    ap.add_argument("--highpass", type=float, default=None, help="design for and identify with --highpass HZ")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--starts", type=int, default=4, help="identify's starts (the first at the perturbed guess)")
     ap.add_argument("--limits", action="store_true",
@@ -124,7 +125,7 @@ def main(argv=None) -> int:
     shipped = load_params(TRUTH)
     opts = DesignOptions(duration=a.duration, sample_rate=a.rate, controller_period=1.0 / a.rate,
                          periods=a.periods, iterations=a.iterations,
-                         record=RecordOptions(motor_counts_per_rev=a.motor_counts))
+                         record=RecordOptions(motor_counts_per_rev=a.motor_counts), highpass_hz=a.highpass)
     d = design(shipped, opts, progress=True)
     names = d["names"]
     res["design"] = {"wall_s": d["wall_s"], "feasibility": d["feasibility"],
@@ -142,7 +143,7 @@ def main(argv=None) -> int:
         csv = record(p_true, exp, opts, seed=200 + k, path=tmp / f"rec{k}.csv")
         t0 = time.perf_counter()
         out = identify(csv, estimate="unknown", init=start_from(p_true, 300 + k), n_starts=a.starts,
-                       progress=False)
+                       progress=False, highpass_hz=a.highpass)
         wall = time.perf_counter() - t0
         truth_g = group_values(p_true)
         rows = {}
@@ -173,7 +174,8 @@ def main(argv=None) -> int:
         est = []
         for s in range(a.seeds):
             csv = record(p_true, exp, opts, seed=500 + s, path=tmp / f"seed{s}.csv")
-            out = identify(csv, estimate="unknown", init=p_true, n_starts=1, progress=False)
+            out = identify(csv, estimate="unknown", init=p_true, n_starts=1, progress=False,
+                           highpass_hz=a.highpass)
             est.append([math.log(out["groups"][n]["value"]) for n in names])
             print(f"seed {s}: {out['iterations']} iterations", flush=True)
         spread = np.std(np.asarray(est), axis=0, ddof=1)

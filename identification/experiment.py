@@ -52,6 +52,7 @@ from .io import DataError, check_outputs, read_json, write_json, write_table
 from .parametrization import BASE_GROUPS_UNKNOWN, group_name, scale_groups
 from .progress import log, progress_bar
 from .recording import EXC_COLS, OUTPUTS, REF_COLS, noise_sigmas
+from .statistics import highpass
 from .replay import LoopSetup, _closed_loop_jacobian, closed_loop_fixed, substeps
 from .synthesis import WORKSPACE_CENTRE, FourierTrajectory, RecordOptions, _encoder_resolution
 
@@ -112,6 +113,7 @@ class DesignOptions:
     max_speed: tuple = (1.5, 0.4, 0.4)            # [rad/s, m/s, m/s]
     voltage_fraction: float = 0.9
     voltage: bool = True                          # design a multisine voltage too (sampled-data PID)
+    highpass_hz: float | None = None              # the information of residuals high-passed above this
     seed: int = 0
     record: RecordOptions = None                  # controller gains, sensors, noise (RecordOptions' defaults)
 
@@ -213,7 +215,15 @@ class _Design:
 
         basis = jnp.eye(z.shape[0])
         (r, y), (cols, _) = jax.vmap(lambda v: jax.jvp(scaled, (z,), (v,)), out_axes=((None, None), 1))(basis)
+        cols = self._filtered(cols, y.shape[0])
         return cols.T @ cols, y
+
+    def _filtered(self, cols, n):
+        """Sensitivities as identification sees them (``identify --highpass``)."""
+        if not self.opts.highpass_hz:
+            return cols
+        w = max(1, int(round(self.opts.sample_rate / self.opts.highpass_hz)))
+        return highpass(cols.reshape(n, len(OUTPUTS), -1), w).reshape(cols.shape)
 
     def fisher_blocks(self, a, b, v=None, t=None):
         """The Fisher matrix split by signal, ``(9, P, P)`` in the order of ``OUTPUTS``: another
@@ -224,7 +234,8 @@ class _Design:
             return (self.outputs(zz, a, b, v, t) / self.sigma).ravel()
 
         cols = jax.vmap(lambda e: jax.jvp(scaled, (z,), (e,))[1], out_axes=1)(jnp.eye(z.shape[0]))
-        cols = cols.reshape(-1, len(OUTPUTS), z.shape[0])
+        n = cols.shape[0] // len(OUTPUTS)
+        cols = self._filtered(cols, n).reshape(n, len(OUTPUTS), z.shape[0])
         return jnp.einsum("nsi,nsj->sij", cols, cols)
 
     def penalty(self, a, b, y):
@@ -373,6 +384,7 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
             "sample_rate_hz": float(o.sample_rate),
             "controller_period_s": o.controller_period, "periods": int(o.periods),
             "motor_counts_per_rev": int(o.record.motor_counts_per_rev),
+            "highpass_hz": o.highpass_hz,
             "reference": res["trajectory"].to_json(),
             "voltage": None if volt is None else volt.to_json(),
             "criterion": f"D-optimal, regularised at {100 * TARGET_REL_STD:g} % relative std: "

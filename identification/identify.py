@@ -48,7 +48,7 @@ from .plots import plot_identification, plot_signals
 from .progress import log
 from .recording import OUTPUTS, Recording, load_recording, noise_sigmas
 from .replay import SIM_ATOL, SIM_RTOL, closed_loop, closed_loop_fixed, loop_setup, substeps
-from .statistics import covariance, identifiability, relative_errors
+from .statistics import covariance, highpass, identifiability, relative_errors
 
 
 class Problem:
@@ -56,7 +56,7 @@ class Problem:
 
     def __init__(self, rec: Recording, p0: Params, groups: Sequence[Sequence[str]], *,
                  model: str = "lagrange", rtol: float | None = None, atol: float | None = None,
-                 max_steps: int = 100_000, n_sub: int | None = None):
+                 max_steps: int = 100_000, n_sub: int | None = None, highpass_hz: float | None = None):
         self.rec = rec
         self.p0 = p0
         self.groups = [tuple(g) for g in groups]
@@ -84,6 +84,9 @@ class Problem:
                             f"{self.m} residuals for {self.P} parameters")
         self._meas = jnp.asarray(self.meas)
         self._w = jnp.asarray(1.0 / self.sigma)
+        # residuals high-passed above this frequency (None: as measured)
+        self.highpass_hz = highpass_hz
+        self._window = 0 if not highpass_hz else max(1, int(round(rec.sample_rate / highpass_hz)))
         self._compiled: dict = {}
         self._primal = jax.jit(lambda z: self.residual(z, forward=False))
         self._sim = jax.jit(lambda z: self.simulate(z))
@@ -116,13 +119,14 @@ class Problem:
     def residual(self, z, *, forward: bool = True, scale=1.0):
         """Weighted residuals times ``scale``; a failed solve gives :data:`solve.BIG_RESIDUAL` (inf)."""
         y, ok = self.simulate(z, forward=forward)
-        r = ((y[:, self.idx] - self._meas) * self._w).ravel() * scale
+        r = (highpass(y[:, self.idx] - self._meas, self._window) * self._w).ravel() * scale
         return jnp.where(ok, r, solve.BIG_RESIDUAL)
 
     def fingerprint(self, extra=()) -> str:
         h = hashlib.sha256()
         h.update(self.rec.fingerprint().encode())
         h.update(json.dumps([self.names, self.g0.tolist(), self.model_name, self.rtol, self.atol, self.n_sub,
+                             self.highpass_hz,
                              list(extra)]).encode())
         h.update(json.dumps({k: float(v) for k, v in self.p0.to_dict().items()}).encode())
         return h.hexdigest()[:16]
@@ -134,7 +138,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
              spread: float = 1.5, seed: int = 0, optimizer: str = "lm", max_iter: int = solve.DEFAULT_MAX_ITER,
              sim_rtol: float | None = None, sim_atol: float | None = None,
              lr: float = 0.05, progress: bool = True, checkpoint: str | os.PathLike | None = None,
-             callback: Callable | None = None) -> dict:
+             callback: Callable | None = None, highpass_hz: float | None = None) -> dict:
     """Identify ``estimate`` from the recording; write RESULT.json atomically; return it.
 
     The closed loop is replayed by fixed RK4 steps per sample (:func:`~identification.replay.closed_loop_fixed`);
@@ -151,7 +155,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     else:
         p0 = preset(preset_name)
     groups = parse_estimate(estimate)
-    prob = Problem(rec, p0, groups, model=model, rtol=sim_rtol, atol=sim_atol)
+    prob = Problem(rec, p0, groups, model=model, rtol=sim_rtol, atol=sim_atol, highpass_hz=highpass_hz)
     ck = Path(checkpoint) if checkpoint is not None else (
         Path(str(out) + ".ckpt.npz") if out is not None else None)
     inputs = (rec.path, rec.sidecar) + ((init,) if isinstance(init, (str, os.PathLike)) else ())
@@ -229,7 +233,7 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
               for i in range(Z0.shape[0])]
     return {
         "recording": str(prob.rec.path), "recording_fingerprint": prob.rec.fingerprint(),
-        "model": prob.model_name, "optimizer": optimizer,
+        "model": prob.model_name, "optimizer": optimizer, "highpass_hz": prob.highpass_hz,
         "signals": list(prob.signals), "n_residuals": prob.m,
         "estimated": prob.names,
         "parameters": params,

@@ -96,3 +96,24 @@ def relative_errors(sim: np.ndarray, meas: np.ndarray, signals: Sequence[str]) -
 
 
 __all__ = ["REL_STD_MAX", "covariance", "identifiability", "relative_errors"]
+
+
+def highpass(x, window: int):
+    r"""``x − (its centred moving average over ``window`` samples)`` along axis 0: a linear
+    high-pass (corner ≈ sample rate / window) applied alike to the simulated and the measured
+    signals, so that output error is fitted above the frequencies where a quantized sampled
+    loop wanders (the drive holds the arm within a count or two, slowly, in a way no replay
+    from exact encoders follows). At the ends the average is over the samples there are.
+    Traceable; ``window`` ≤ 1 returns ``x``."""
+    import jax.numpy as jnp
+
+    if window <= 1:
+        return x
+    n = x.shape[0]
+    h = window // 2
+    cs = jnp.concatenate([jnp.zeros((1,) + x.shape[1:], x.dtype), jnp.cumsum(x, axis=0)])
+    i = jnp.arange(n)
+    lo, hi = jnp.maximum(i - h, 0), jnp.minimum(i + h + 1, n)
+    shape = (n,) + (1,) * (x.ndim - 1)
+    return x - (cs[hi] - cs[lo]) / (hi - lo).reshape(shape)
+

@@ -282,7 +282,7 @@ def synthesize(p_true: Params, *, seed: int = 0, opts: RecordOptions | None = No
     excitation.update({"selected": entry, "candidates": tried,
                        "criterion": "condition number of the noise-scaled sensitivity of the 24 "
                                     "base parameters (smaller is better)"} if opts.excitation is None
-                      else {"source": "designed (robotau design)"})
+                      else {"selected": entry, "source": "designed (robotau design)"})
     meta = {
         "format": FORMAT,
         "synthetic": True,

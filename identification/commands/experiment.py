@@ -42,6 +42,9 @@ def register(subparsers, parent):
                    metavar=("RAD_S", "M_S", "M_S"), help="reference speed limits (default 1.5 0.4 0.4)")
     p.add_argument("--motor-counts", type=O.count, default=8192,
                    help="motor encoder counts per revolution of the recording to be made (default 8192)")
+    p.add_argument("--highpass", type=O.positive, default=None, metavar="HZ",
+                   help="the information of residuals high-passed above HZ (as identify --highpass HZ "
+                        "will fit them)")
     p.add_argument("--seed", type=O.integer, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_design)
@@ -66,7 +69,8 @@ def cmd_design(args):
                          periods=args.periods, n_harmonics=args.harmonics, iterations=args.iterations,
                          margin=args.margin, max_speed=tuple(args.max_speed),
                          voltage=not (args.no_voltage or args.continuous), seed=args.seed,
-                         record=RecordOptions(motor_counts_per_rev=args.motor_counts))
+                         record=RecordOptions(motor_counts_per_rev=args.motor_counts),
+                         highpass_hz=args.highpass)
     res = design(p, opts, progress=not (args.no_progress or getattr(args, "json", False)))
     if args.plot:
         plot_experiment(args.plot, res)

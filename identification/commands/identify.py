@@ -64,6 +64,10 @@ def register(subparsers, parent):
     p.add_argument("--max-iter", type=O.count, default=None,
                    help="iteration cap (default 150)")
     p.add_argument("--lr", type=O.positive, default=0.05, help="optax learning rate (log space)")
+    p.add_argument("--highpass", type=O.positive, default=None, metavar="HZ",
+                   help="fit the residuals high-passed above HZ (a centred moving average of 1/HZ s "
+                        "subtracted from simulated and measured signals alike): for a quantized "
+                        "sampled-data loop, whose slow wander of a count or two no replay follows")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_identify)
 
@@ -127,7 +131,7 @@ def cmd_identify(args):
     res = identify(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
                    model=args.model, out=args.out, plot=args.plot, resume=args.resume,
                    n_starts=args.starts, spread=args.spread, seed=args.seed, optimizer=args.optimizer,
-                   lr=args.lr, **cap,
+                   lr=args.lr, highpass_hz=args.highpass, **cap,
                    progress=not (args.no_progress or getattr(args, "json", False)))
     lines = [f"wrote {args.out}: converged={res['converged']} after {res['iterations']} iterations, "
              f"{res['wall_time_s']:.0f} s; cost {res['fit']['cost']:.1f}, sigma_hat {res['fit']['sigma_hat']:.3f}"]
