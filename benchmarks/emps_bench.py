@@ -34,6 +34,7 @@ from identification.progress import show_log_messages  # noqa: E402
 from robotau_jax.emps_axis import FRACTION, SIGNED, Axis  # noqa: E402
 
 KEYS = ("position", "velocity", "acceleration", "force")
+RACE_REPEATS = 3
 
 
 def scipy_race(est):
@@ -49,11 +50,18 @@ def scipy_race(est):
     prob.set_scales(z0)
     z, r, J, info = E.fit(prob, z0, 40)
     ours_cold = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    z, r, J, info = E.fit(prob, z0, 40)
-    ours_warm = time.perf_counter() - t0
-    # scipy gets the already compiled residual: it pays only for its simulations
-    sc = E.scipy_comparison(prob, z0, ours_warm)
+    # warm: three alternating runs each, the medians (a shared machine's load hits both alike)
+    warm, runs = [], []
+    for _ in range(RACE_REPEATS):
+        t0 = time.perf_counter()
+        z, r, J, info = E.fit(prob, z0, 40)
+        warm.append(time.perf_counter() - t0)
+        # scipy gets the already compiled residual: it pays only for its simulations
+        runs.append(E.scipy_comparison(prob, z0, warm[-1]))
+    ours_warm = float(np.median(warm))
+    sc = sorted(runs, key=lambda x: x["scipy_wall_s"])[len(runs) // 2]
+    sc = dict(sc, ours_wall_s=ours_warm, ratio=sc["scipy_wall_s"] / ours_warm,
+              ours_warm_runs_s=warm, scipy_runs_s=[x["scipy_wall_s"] for x in runs])
     return {"ours_cold_s": ours_cold, "ours_warm_s": ours_warm, "ours_cost": info["cost"],
             "ours_iterations": info["iterations"], "ours_nfev": info["n_fev"],
             "ours_njev": info["n_jev"], "ours_converged": info["converged"], **sc,
@@ -115,7 +123,7 @@ def main(argv=None):
     L = ["# EMPS: identifying a real servo axis", "",
          "Measured by `benchmarks/emps_bench.py` (command below) on "
          f"{platform.machine()}, {platform.python_version()}, CPU; the whole study took "
-         f"{study_s:.0f} s, the scipy race {race['scipy_wall_s'] + race['ours_cold_s'] + race['ours_warm_s']:.0f} s.",
+         f"{study_s:.0f} s, the scipy race {sum(race['scipy_runs_s']) + race['ours_cold_s'] + sum(race['ours_warm_runs_s']):.0f} s.",
          "", "    python benchmarks/emps_bench.py", "",
          "The same study without two_mass and the race: `robotau emps --json [--plot DIR]`.", "",
          "## IDIM-LS against the published estimates", "",
@@ -179,10 +187,12 @@ def main(argv=None):
           "jitted residual for both):", "",
           f"- ours, the Levenberg–Marquardt loop of `identification.solve` on the forward-mode Jacobian "
           f"(one fit, stop tolerance `identification.emps.FIT_FTOL`): {race['ours_cold_s']:.2f} s including "
-          f"compilation, {race['ours_warm_s']:.2f} s warm ({race['ours_iterations']} iterations; {race['ours_njev']} "
+          f"compilation, {race['ours_warm_s']:.2f} s warm (median of {RACE_REPEATS} runs alternating with scipy's: "
+          + ", ".join(f"{x:.2f}" for x in race["ours_warm_runs_s"]) + f" s; {race['ours_iterations']} iterations; {race['ours_njev']} "
           f"evaluations of the residual with its Jacobian and {race['ours_nfev']} of the residual alone), "
           f"cost {race['ours_cost']:.6g};",
-          f"- scipy `least_squares(method='lm', jac='2-point')`: {race['scipy_wall_s']:.2f} s, "
+          f"- scipy `least_squares(method='lm', jac='2-point')`: {race['scipy_wall_s']:.2f} s (median: "
+          + ", ".join(f"{x:.2f}" for x in race["scipy_runs_s"]) + " s), "
           f"{race['scipy_nfev']} residual evaluations, cost {race['scipy_cost']:.6g};",
           f"- wall time ours / scipy: {race['ours_over_scipy']:.2f} (warm), {race['ours_cold_over_scipy']:.2f} "
           "(ours cold).", "",

@@ -104,6 +104,32 @@ def limits(p, opts: DesignOptions, exp, names) -> dict:
             for i, n in enumerate(names) if base[i] > TARGET_REL_STD}
 
 
+def description_error(tmp: Path, seed: int = 3) -> dict:
+    """σ̂ at the true parameters of a 6 s, 1 kHz recording of the shipped truth made with a
+    sampled-data PID (record's random trajectory, no added voltage), replayed as the sidecar
+    describes it (sampled) and as if the PID had been continuous."""
+    from identification.identify import Problem
+    from identification.parametrization import parse_estimate
+    from identification.recording import load_recording
+
+    p = load_params(TRUTH)
+    cols, meta = synthesize(p, seed=seed, opts=RecordOptions(duration=6.0, sample_rate=1000.0,
+                                                             candidates=0, controller_period=1e-3))
+    save_recording(tmp / "sampled.csv", cols, meta)
+    cont = json.loads(json.dumps(meta))
+    for k in ("sample_period_s", "delay_samples"):
+        cont["controller"].pop(k)
+    cont["controller"]["velocity"] = "exact"
+    save_recording(tmp / "continuous.csv", cols, cont)
+    out = {}
+    for name in ("sampled", "continuous"):
+        prob = Problem(load_recording(tmp / f"{name}.csv"), p, parse_estimate("unknown"))
+        r = np.asarray(prob.primal_residual(np.zeros(prob.P))).reshape(-1, len(prob.signals))
+        out[name] = {"sigma_hat_at_truth": float(np.sqrt(np.mean(r ** 2))),
+                     "per_signal": dict(zip(prob.signals, np.sqrt(np.mean(r ** 2, axis=0)).tolist()))}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=30.0)
@@ -115,6 +141,8 @@ def main(argv=None) -> int:
     ap.add_argument("--highpass", type=float, default=None, help="design for and identify with --highpass HZ")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--starts", type=int, default=4, help="identify's starts (the first at the perturbed guess)")
+    ap.add_argument("--description-error", action="store_true",
+                    help="also: a sampled-data recording replayed as sampled and as continuous")
     ap.add_argument("--limits", action="store_true",
                     help="also: what would bring the groups short of 2 %% there (CRB with 4x the "
                          "duration, 4x finer encoders, 4x less voltage noise)")
@@ -186,6 +214,11 @@ def main(argv=None) -> int:
                             "within_1.5": all(1 / 1.5 <= r <= 1.5 for r in ratio.values())}
         print(f"CRB check: spread/CRB in [{min(ratio.values()):.2f}, {max(ratio.values()):.2f}] over "
               f"{len(ratio)} groups", flush=True)
+    if a.description_error:
+        res["description_error"] = description_error(tmp)
+        print("sigma_hat at the truth, sampled-data recording described as "
+              + ", ".join(f"{k}: {v['sigma_hat_at_truth']:.3g}" for k, v in res["description_error"].items()),
+              flush=True)
     if a.limits:
         res["limits"] = limits(shipped, opts, exp, names)
         for n, row in res["limits"].items():

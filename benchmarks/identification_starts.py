@@ -254,10 +254,11 @@ sample-aligned fixed-step replay (RK4, `identification.replay.closed_loop_fixed`
 weak log-normal prior (σ = 1 in log, a factor e) centred on the initial guess so directions
 the data do not determine stay put instead of wandering into stiff corners; optax Adam
 (reverse mode) with `--optimizer optax`. Multi-start: `--starts` guesses perturbed by
-`--spread`, vmapped, the lowest cost wins. Converged when the cost fell by less than
-0.5·σ̂² over 6 iterations with the last LM step accepted, or when no log-parameter moved by
-more than 1e-6 over 6 iterations (noiseless data, where σ̂² itself keeps shrinking); the
-default cap is 150 iterations. **Uncertainty**: Gauss–Newton covariance of the data
+`--spread`, vmapped, the lowest cost wins. Converged when the Gauss–Newton decrement
+½gᵀH⁻¹g at the last Jacobian is below 0.005·σ̂² (the minimum of the local quadratic model
+within 0.1σ, jointly), or when the cost fell by less than 0.5·σ̂² over 6 iterations with the
+last LM step accepted, or when no log-parameter moved by more than 1e-6 over 6 iterations
+(noiseless data, where σ̂² itself keeps shrinking); the default cap is 150 iterations. **Uncertainty**: Gauss–Newton covariance of the data
 residuals at the optimum, σ̂²(JᵀJ)⁺ with σ̂² = ‖r‖²/(m − P). **Identifiable**: relative σ
 below 0.5 %; every singular direction of the scaled Jacobian whose σ̂/sᵢ exceeds 0.5 % is
 reported with its dominant parameters (the groups the data cannot separate), as are the

@@ -27,7 +27,7 @@ from .io import DataError, load_checkpoint, save_checkpoint
 from .progress import log, progress_bar
 
 BIG_RESIDUAL = float("inf")  # residual of a failed solve: LM rejects the step
-DEFAULT_MAX_ITER = 150       # starts off by ×3 converge in 20–82 iterations (docs/identification.md)
+DEFAULT_MAX_ITER = 150       # starts off by ×3 converge in 20–67 iterations (docs/identification.md)
 PRIOR_SIGMA = 1.0            # weak log-normal prior on every group, centred at its initial guess
 STALL_ITERS = 6              # convergence: cost change over this many iterations ...
 FTOL = 0.5                   # ... below FTOL·σ̂²

@@ -122,3 +122,38 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
         e = jnp.zeros(3).at[k].set(h)
         fd = (np.asarray(f(z + e)) - np.asarray(f(z - e))) / (2 * h)
         assert np.linalg.norm(J[:, k] - fd) < 1e-5 * np.linalg.norm(fd), k
+
+
+def test_highpass_removes_slow_wander_and_keeps_white_noise():
+    from identification.statistics import highpass
+
+    rng = np.random.default_rng(0)
+    n, w = 4000, 50
+    slow = np.sin(2 * np.pi * np.arange(n) / 2000.0)[:, None] * np.ones((1, 2))
+    white = rng.normal(size=(n, 2))
+    out = np.asarray(highpass(jnp.asarray(slow + white), w))
+    inner = slice(w, n - w)
+    assert np.std(out[inner] - white[inner]) < 0.2          # the wander is gone, the noise stays
+    assert np.std(out[inner]) == pytest.approx(1.0, rel=0.05)
+    np.testing.assert_allclose(np.asarray(highpass(jnp.ones((10, 3)), 4)), 0.0, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(highpass(jnp.asarray(white), 1)), white)
+
+
+def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
+    rc, d = run_cli("design", "--out", str(tmp_path / "exc.txt"))
+    assert rc == 2 and ".csv" in d["error"]
+    rc, d = run_cli("design", "--out", str(tmp_path / "exc.csv"), "--margin", "0.6")
+    assert rc == 2 and "--margin" in d["error"]
+    lonely = tmp_path / "lonely.csv"
+    lonely.write_text("t,theta_ref,r_ref,z_ref\n0,1,0.5,0.5\n")
+    rc, d = run_cli("record", "--params", str(TRUTH), "--excitation", str(lonely),
+                    "--out", str(tmp_path / "rec.csv"))
+    assert rc == 2 and "sidecar" in d["error"] and "lonely" in d["error"]
+    rc, d = run_cli("record", "--params", str(TRUTH), "--delay", "1", "--out", str(tmp_path / "rec.csv"))
+    assert rc == 2 and "--controller-period" in d["error"]
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t\n0\n")
+    bad.with_suffix(".json").write_text(json.dumps({"format": "robotau-experiment/1", "reference": {"a": [1]}}))
+    rc, d = run_cli("record", "--params", str(TRUTH), "--excitation", str(bad), "--out", str(tmp_path / "r2.csv"))
+    assert rc == 2 and "reference" in d["error"]
+    assert not (tmp_path / "rec.csv").exists() and not (tmp_path / "r2.csv").exists()
