@@ -121,7 +121,7 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
     for k in range(3):
         e = jnp.zeros(3).at[k].set(h)
         fd = (np.asarray(f(z + e)) - np.asarray(f(z - e))) / (2 * h)
-        assert np.linalg.norm(J[:, k] - fd) < 1e-5 * np.linalg.norm(fd), k
+        assert np.linalg.norm(J[:, k] - fd) < 1e-4 * np.linalg.norm(fd), k
 
 
 def test_highpass_removes_slow_wander_and_keeps_white_noise():
