@@ -54,7 +54,8 @@ from .progress import log, progress_bar
 from .recording import EXC_COLS, OUTPUTS, REF_COLS, noise_sigmas
 from .statistics import highpass
 from .replay import LoopSetup, _closed_loop_jacobian, closed_loop_fixed, substeps
-from .synthesis import WORKSPACE_CENTRE, FourierTrajectory, RecordOptions, _encoder_resolution
+from .synthesis import (WORKSPACE_CENTRE, FourierTrajectory, RecordOptions, _encoder_resolution,
+                        fourier_series)
 
 EXPERIMENT_FORMAT = "robotau-experiment/1"
 TARGET_REL_STD = 0.02
@@ -124,18 +125,14 @@ class DesignOptions:
 
 def _fourier(a, b, period, centre, t):
     """Traceable q, q̇ of :class:`FourierTrajectory` with the constraints projected in: Σa = 0,
-    Σk·b = 0 (rest at t = 0), q(0) = centre."""
+    Σk·b = 0 (rest at t = 0), q(0) = centre; and the projected ``(a, b, centre)``."""
     K = a.shape[1]
     k = jnp.arange(1, K + 1, dtype=t.dtype)
     a = a - jnp.mean(a, axis=1, keepdims=True)
     b = b - jnp.outer(b @ k, k) / (k @ k)
-    w = 2 * jnp.pi / period
-    arg = t[:, None] * (k * w)[None, :]
-    s, c = jnp.sin(arg), jnp.cos(arg)
-    q = s @ (a / (k * w)).T - c @ (b / (k * w)).T
-    qd = c @ a.T + s @ b.T
-    offset = jnp.sum(b / (k * w), axis=1)
-    return q + centre + offset, qd, (a, b, centre + offset)
+    centre = centre + jnp.sum(b / (k * (2 * jnp.pi / period)), axis=1)
+    q, qd = fourier_series(a, b, period, centre, t)
+    return q, qd, (a, b, centre)
 
 
 class _Design:

@@ -34,6 +34,15 @@ WORKSPACE_CENTRE = (math.pi / 2, 0.49, 0.52)
 DEFAULT_AMPLITUDE = (0.12, 0.05, 0.05)     # peak excursion from the centre [rad, m, m]
 
 
+def fourier_series(a, b, period, centre, t):
+    """q(t), q̇(t) of :class:`FourierTrajectory`'s series (traceable): ``(n, 3)`` each."""
+    k = jnp.arange(1, a.shape[1] + 1, dtype=t.dtype)
+    w = 2 * jnp.pi / period
+    arg = t[:, None] * (k * w)[None, :]
+    s, c = jnp.sin(arg), jnp.cos(arg)
+    return s @ (a / (k * w)).T - c @ (b / (k * w)).T + centre, c @ a.T + s @ b.T
+
+
 @dataclass
 class FourierTrajectory:
     r"""q_j(t) = c_j + Σ_k a_jk/(kω)·sin(kωt) − b_jk/(kω)·cos(kωt) + o_j, ω = 2π/period.
@@ -48,16 +57,9 @@ class FourierTrajectory:
     centre: np.ndarray     # (3,)
 
     def __call__(self, t: np.ndarray):
-        t = np.asarray(t, float)[:, None]
-        k = np.arange(1, self.a.shape[1] + 1)[None, :]
-        w = 2 * np.pi / self.period
-        q = np.zeros((t.shape[0], 3))
-        qd = np.zeros_like(q)
-        for j in range(3):
-            s, c = np.sin(k * w * t), np.cos(k * w * t)
-            q[:, j] = (self.a[j] / (k * w) * s - self.b[j] / (k * w) * c).sum(1)
-            qd[:, j] = (self.a[j] * c + self.b[j] * s).sum(1)
-        return q + self.centre, qd
+        q, qd = fourier_series(jnp.asarray(self.a), jnp.asarray(self.b), self.period,
+                               jnp.asarray(self.centre), jnp.asarray(t, float))
+        return np.asarray(q), np.asarray(qd)
 
     @staticmethod
     def random(rng: np.random.Generator, period: float, n_harmonics: int = 5,
