@@ -37,8 +37,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from identification.experiment import (TARGET_REL_STD, DesignOptions, _Design, crb, design,  # noqa: E402
-                                       save_experiment)
+from identification.experiment import TARGET_REL_STD, crb, save_experiment  # noqa: E402
+from identification.optimal_design import DesignOptions, _Design, design  # noqa: E402
 from identification.identify import identify  # noqa: E402
 from identification.parametrization import BASE_GROUPS_UNKNOWN  # noqa: E402
 from identification.recording import save_recording  # noqa: E402

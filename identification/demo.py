@@ -66,7 +66,8 @@ def design_record_identify(out_dir, design_at=None, *, duration: float = 6.0, ra
     the design point. Writes ``experiment.csv/.json/.png``, ``experiment_recording.csv/.json``,
     ``experiment_result.json`` and ``experiment_identify.png``; returns the predicted and the
     achieved relative σ per group."""
-    from .experiment import TARGET_REL_STD, DesignOptions, design, save_experiment
+    from .experiment import TARGET_REL_STD, save_experiment
+    from .optimal_design import DesignOptions, design
     from .plots import plot_experiment
     from .recording import save_recording
     from .synthesis import RecordOptions, synthesize

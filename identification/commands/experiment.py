@@ -53,7 +53,8 @@ def register(subparsers, parent):
 def cmd_design(args):
     from robotau_jax.params import load_params, preset
 
-    from identification.experiment import DesignOptions, design, save_experiment
+    from identification.experiment import save_experiment
+    from identification.optimal_design import DesignOptions, design
     from identification.plots import plot_experiment
     from identification.synthesis import RecordOptions
 

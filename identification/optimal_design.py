@@ -1,0 +1,304 @@
+r"""Optimal experiments (``robotau design``): the excitation that makes the unknown groups
+identifiable, chosen by gradient through the differentiable closed loop (the experiment's
+format and the Cramér–Rao bound: :mod:`identification.experiment`).
+
+The experiment is the reference a real drive replays: a finite Fourier series per joint
+(:class:`~identification.synthesis.FourierTrajectory`, at rest at the start of every period,
+starting at the workspace centre), tracked by the recording's PID (continuous, or sampled at
+``controller_period`` with zero-order hold, as :func:`identification.replay.closed_loop_fixed`
+replays it). Its information about the 24 base groups ``g = g₀·exp(z)`` is the Fisher matrix
+of the noise-scaled outputs,
+
+    F = JᵀJ,   J = ∂(y/σ)/∂z   (all 9 signals, σ from the sensors and the controller,
+                                :func:`identification.recording.noise_sigmas`),
+
+whose inverse is the Cramér–Rao bound: the smallest covariance any unbiased estimate from
+that experiment can have; ``√(F⁻¹)ᵢᵢ`` is the relative standard deviation of group i.
+
+Criterion: a D-optimal design regularised at the target precision,
+
+    maximise  Σᵢ log(λᵢ(F) + 1/s²)        s = :data:`TARGET_REL_STD` (2 %)
+
+(λᵢ the eigenvalues of F). Plain D-optimality (log det F) is invariant to how each group is
+scaled but spends effort on directions already known far better than needed; the worst
+Cramér–Rao bound is not differentiable where the worst group changes. With the ``1/s²``
+floor a direction determined to better than 2 % hardly counts any more, and the gradient goes
+to the groups still short of it.
+
+Constraints a rig imposes, as quadratic penalties during the optimisation and checked on the
+result: the reference inside the joint limits with a margin, its speed below ``max_speed``,
+the simulated voltage inside ``voltage_fraction`` of the limit (so that saturation stays
+rare). The design is computed on one period of the experiment; a periodic experiment of
+``periods`` periods has ``periods`` times that information, and the bound is reported for
+the whole experiment by one more simulation.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from robotau_jax.drive import motor_to_link_ratio, voltage_limits
+from robotau_jax.equilibrium import hold_voltage
+from robotau_jax.models import Lagrange
+from robotau_jax.params import Params
+
+from .experiment import TARGET_REL_STD, Experiment, Multisine, crb
+from .parametrization import BASE_GROUPS_UNKNOWN, group_name, scale_groups
+from .progress import log, progress_bar
+from .recording import OUTPUTS, noise_sigmas
+from .replay import LoopSetup, _closed_loop_jacobian, closed_loop_fixed, substeps
+from .statistics import highpass
+from .synthesis import (WORKSPACE_CENTRE, FourierTrajectory, RecordOptions, _encoder_resolution,
+                        fourier_series)
+
+PENALTY = 1e4
+
+
+@dataclass
+class DesignOptions:
+    duration: float = 30.0
+    sample_rate: float = 1000.0
+    controller_period: float | None = 1e-3        # None: a continuous PID
+    periods: int = 3
+    n_harmonics: int = 10
+    iterations: int = 40
+    learning_rate: float = 0.08
+    margin: float = 0.05                          # of each joint's range, kept clear of its limits
+    max_speed: tuple = (1.5, 0.4, 0.4)            # [rad/s, m/s, m/s]
+    voltage_fraction: float = 0.9
+    voltage: bool = True                          # design a multisine voltage too (sampled-data PID)
+    highpass_hz: float | None = None              # the information of residuals high-passed above this
+    seed: int = 0
+    record: RecordOptions = None                  # controller gains, sensors, noise (RecordOptions' defaults)
+
+    def __post_init__(self):
+        if self.record is None:
+            self.record = RecordOptions()
+
+
+def _fourier(a, b, period, centre, t):
+    """Traceable q, q̇ of :class:`FourierTrajectory` with the constraints projected in: Σa = 0,
+    Σk·b = 0 (rest at t = 0), q(0) = centre; and the projected ``(a, b, centre)``."""
+    K = a.shape[1]
+    k = jnp.arange(1, K + 1, dtype=t.dtype)
+    a = a - jnp.mean(a, axis=1, keepdims=True)
+    b = b - jnp.outer(b @ k, k) / (k @ k)
+    centre = centre + jnp.sum(b / (k * (2 * jnp.pi / period)), axis=1)
+    q, qd = fourier_series(a, b, period, centre, t)
+    return q, qd, (a, b, centre)
+
+
+class _Design:
+    """The experiment's closed loop and its information, as functions of the coefficients."""
+
+    def __init__(self, p: Params, opts: DesignOptions, t: np.ndarray):
+        self.p, self.opts, self.model = p, opts, Lagrange()
+        ro = opts.record
+        self.umax = np.asarray(voltage_limits(p), float)
+        res = _encoder_resolution(ro)
+        self.cycles = 0
+        if opts.controller_period is not None:
+            h = 1.0 / opts.sample_rate
+            self.cycles = int(round(h / opts.controller_period))
+            if self.cycles < 1 or abs(self.cycles * opts.controller_period - h) > 1e-6 * h:
+                raise ValueError(f"design: --controller-period {opts.controller_period:g} s must divide "
+                                 f"the sample period {h:g} s")
+        meta = {"encoder_resolution": res, "voltage_noise_std": ro.voltage_noise_std,
+                "motor_to_link_ratio": np.asarray(motor_to_link_ratio(p)).tolist()}
+        if self.cycles:
+            meta["controller"] = {"kp": list(ro.kp), "kd": list(ro.kd),
+                                  "sample_period_s": opts.controller_period}
+        self.sigma = jnp.asarray(noise_sigmas(meta, OUTPUTS))
+        self.t = jnp.asarray(t)
+        self.period = opts.duration / opts.periods
+        self.centre = jnp.asarray(WORKSPACE_CENTRE)
+        self.groups = tuple(tuple(g) for g in BASE_GROUPS_UNKNOWN)
+        self.lo = np.array([p.theta_min, p.r_min, p.z_min])
+        self.hi = np.array([p.theta_max, p.r_max, p.z_max])
+        self.freqs = jnp.asarray(Multisine.lines(self.period, opts.sample_rate))
+        self.phases = jnp.asarray(Multisine.schroeder(np.asarray(self.freqs)))
+        self.with_voltage = bool(opts.voltage and self.cycles)
+        setup = self.setup(*self._init_coeffs(np.random.default_rng(0))[:2])
+        self.n_sub = substeps(self.model, p, setup)
+
+    def _init_coeffs(self, rng):
+        tr = FourierTrajectory.random(rng, self.period, self.opts.n_harmonics)
+        # a start inside the speed limits: shrink each joint's excursion until it is
+        _, qd = tr(np.linspace(0.0, self.period, 4001))
+        shrink = np.minimum(1.0, 0.7 * np.asarray(self.opts.max_speed) / np.max(np.abs(qd), axis=0))
+        return jnp.asarray(tr.a * shrink[:, None]), jnp.asarray(tr.b * shrink[:, None]), tr
+
+    def voltage(self, v, t):
+        arg = 2 * jnp.pi * t[:, None, None] * self.freqs[None, None, :] + self.phases[None]
+        return jnp.sum(jnp.exp(v)[None] * jnp.cos(arg), axis=2)
+
+    def setup(self, a, b, v=None, t=None):
+        t = self.t if t is None else t
+        q, _, _ = _fourier(a, b, self.period, self.centre, t)
+        ro = self.opts.record
+        return LoopSetup(ts=t, ref_q=q, ref_qd=jnp.gradient(q, t, axis=0),
+                         u_exc=None if v is None else self.voltage(v, t),
+                         kp=jnp.asarray(ro.kp, float), ki=jnp.asarray(ro.ki, float),
+                         kd=jnp.asarray(ro.kd, float), kaw=jnp.asarray(ro.kaw, float),
+                         u_ff=hold_voltage(self.p, q[0]), umax=jnp.asarray(self.umax),
+                         ratio=motor_to_link_ratio(self.p), cycles=self.cycles,
+                         delay=int(ro.delay) if self.cycles else 0)
+
+    def init_voltage(self):
+        """Log line amplitudes: each joint's multisine at 5 % of its voltage limit (rms)."""
+        F = self.freqs.shape[0]
+        amp = 0.05 * self.umax / math.sqrt(F / 2.0)
+        return jnp.log(jnp.broadcast_to(jnp.asarray(amp)[:, None], (3, F)))
+
+    def outputs(self, z, a, b, v=None, t=None):
+        y, _ = closed_loop_fixed(self.model, scale_groups(self.p, self.groups, z), self.setup(a, b, v, t),
+                                 n_sub=self.n_sub)
+        return y
+
+    def fisher(self, a, b, v=None, t=None):
+        """F = JᵀJ of the noise-scaled outputs over ``t`` and the simulated outputs."""
+        z = jnp.zeros(len(self.groups))
+
+        def scaled(zz):
+            y = self.outputs(zz, a, b, v, t)
+            return (y / self.sigma).ravel(), y
+
+        basis = jnp.eye(z.shape[0])
+        (r, y), (cols, _) = jax.vmap(lambda v: jax.jvp(scaled, (z,), (v,)), out_axes=((None, None), 1))(basis)
+        cols = self._filtered(cols, y.shape[0])
+        return cols.T @ cols, y
+
+    def _filtered(self, cols, n):
+        """Sensitivities as identification sees them (``identify --highpass``)."""
+        if not self.opts.highpass_hz:
+            return cols
+        w = max(1, int(round(self.opts.sample_rate / self.opts.highpass_hz)))
+        return highpass(cols.reshape(n, len(OUTPUTS), -1), w).reshape(cols.shape)
+
+    def fisher_blocks(self, a, b, v=None, t=None):
+        """The Fisher matrix split by signal, ``(9, P, P)`` in the order of ``OUTPUTS``: another
+        noise level of signal s scales its block by (σ_s/σ_s')²."""
+        z = jnp.zeros(len(self.groups))
+
+        def scaled(zz):
+            return (self.outputs(zz, a, b, v, t) / self.sigma).ravel()
+
+        cols = jax.vmap(lambda e: jax.jvp(scaled, (z,), (e,))[1], out_axes=1)(jnp.eye(z.shape[0]))
+        n = cols.shape[0] // len(OUTPUTS)
+        cols = self._filtered(cols, n).reshape(n, len(OUTPUTS), z.shape[0])
+        return jnp.einsum("nsi,nsj->sij", cols, cols)
+
+    def penalty(self, a, b, y):
+        q, qd, _ = _fourier(a, b, self.period, self.centre, self.t)
+        rng_ = jnp.asarray(self.hi - self.lo)
+        lo = jnp.asarray(self.lo) + self.opts.margin * rng_
+        hi = jnp.asarray(self.hi) - self.opts.margin * rng_
+        pos = jnp.mean((jax.nn.relu(q - hi) ** 2 + jax.nn.relu(lo - q) ** 2) / rng_ ** 2)
+        vmax = jnp.asarray(self.opts.max_speed)
+        spd = jnp.mean(jax.nn.relu(jnp.abs(qd) - vmax) ** 2 / vmax ** 2)
+        ulim = self.opts.voltage_fraction * jnp.asarray(self.umax)
+        volt = jnp.mean(jax.nn.relu(jnp.abs(y[:, 6:9]) - ulim) ** 2 / ulim ** 2)
+        return PENALTY * (pos + spd + volt)
+
+    def objective(self, a, b, v=None):
+        F, y = self.fisher(a, b, v)
+        lam = jnp.linalg.eigvalsh(F * self.opts.periods)
+        info = jnp.mean(jnp.log(jnp.maximum(lam, 0.0) + 1.0 / TARGET_REL_STD ** 2))
+        return -info + self.penalty(a, b, y), (info, y)
+
+    def feasibility(self, a, b, y) -> dict:
+        q, qd, _ = _fourier(a, b, self.period, self.centre, self.t)
+        q, qd, y = np.asarray(q), np.asarray(qd), np.asarray(y)
+        rng_ = self.hi - self.lo
+        return {"inside_limits": bool(np.all(q >= self.lo + self.opts.margin * rng_ - 1e-12)
+                                      and np.all(q <= self.hi - self.opts.margin * rng_ + 1e-12)),
+                "max_speed": np.max(np.abs(qd), axis=0).tolist(),
+                "saturated_fraction": float(np.mean(np.abs(y[:, 6:9]) >= self.umax * (1 - 1e-9))),
+                "peak_voltage_fraction": (np.max(np.abs(y[:, 6:9]), axis=0) / self.umax).tolist()}
+
+
+def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = True) -> dict:
+    """The experiment maximising the regularised D-criterion: ``{"trajectory", "before",
+    "after", "history", "feasibility", "wall_s"}`` (before/after: the Cramér–Rao relative σ
+    of every group for the whole experiment, at the starting and the designed excitation)."""
+    import optax
+
+    opts = opts or DesignOptions()
+    t0 = time.perf_counter()
+    period_n = int(round(opts.duration / opts.periods * opts.sample_rate)) + 1
+    t_period = np.arange(period_n) / opts.sample_rate
+    d = _Design(p, opts, t_period)
+    a, b, _ = d._init_coeffs(np.random.default_rng(opts.seed))
+    scale = jnp.maximum(jnp.sqrt(jnp.mean(a ** 2 + b ** 2, axis=1, keepdims=True)), 1e-9)
+    x = {"a": a / scale, "b": b / scale}
+    if d.with_voltage:
+        x["v"] = d.init_voltage()
+    v0 = x.get("v")
+
+    def loss(x):
+        return d.objective(x["a"] * scale, x["b"] * scale, x.get("v"))
+
+    step_fn = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    opt = optax.adam(opts.learning_rate)
+    state = opt.init(x)
+    hist = []
+    bar = progress_bar(opts.iterations, "design", enabled=progress)
+    best = None
+    try:
+        for it in range(opts.iterations):
+            (val, (info, y)), g = step_fn(x)
+            val, info = float(val), float(info)
+            feas = d.feasibility(x["a"] * scale, x["b"] * scale, y)
+            ok = feas["inside_limits"] and feas["saturated_fraction"] < 0.05 and all(
+                s <= v * (1 + 1e-6) for s, v in zip(feas["max_speed"], opts.max_speed))
+            hist.append({"iteration": it, "objective": val, "information": info, "feasible": ok,
+                         "elapsed_s": time.perf_counter() - t0})
+            if ok and (best is None or info > best[0]):
+                best = (info, jax.tree_util.tree_map(lambda v: v, x))
+            if not all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(g)):
+                log(f"design: non-finite gradient at iteration {it}; stopping with the best so far")
+                break
+            upd, state = opt.update(g, state, x)
+            x = optax.apply_updates(x, upd)
+            bar.update(1)
+            bar.set_postfix_str(f"information {info:.4g}  feasible {ok}")
+    finally:
+        bar.close()
+    if best is None:
+        raise RuntimeError("design: no excitation met the limits (joint margin, speed, voltage "
+                           f"saturated < 5 % of the time); the last one tried: {feas}; try a longer "
+                           "period (fewer --periods), a larger --max-speed or fewer --harmonics")
+    a_opt, b_opt = best[1]["a"] * scale, best[1]["b"] * scale
+    v_opt = best[1].get("v")
+    a0, b0, _ = d._init_coeffs(np.random.default_rng(opts.seed))
+    # the bound of the whole experiment, at the start and at the design
+    n_all = int(round(opts.duration * opts.sample_rate)) + 1
+    t_all = jnp.asarray(np.arange(n_all) / opts.sample_rate)
+    fisher_all = jax.jit(lambda aa, bb, vv: d.fisher(aa, bb, vv, t_all))
+    F0, _ = fisher_all(a0, b0, v0)
+    F1, y1 = fisher_all(a_opt, b_opt, v_opt)
+    _, _, (a_p, b_p, centre) = _fourier(a_opt, b_opt, d.period, d.centre, d.t)
+    traj = FourierTrajectory(np.asarray(a_p), np.asarray(b_p), d.period, np.asarray(centre))
+    volt = None if v_opt is None else Multisine(np.asarray(d.freqs), np.asarray(d.phases),
+                                                np.exp(np.asarray(v_opt)))
+    names = [group_name(g) for g in d.groups]
+    lam = np.linalg.eigvals(np.asarray(_closed_loop_jacobian(d.model, p, d.setup(a_opt, b_opt))))
+    modes = sorted({round(float(abs(l)) / (2 * np.pi), 1) for l in lam if abs(l.imag) > 0.1 * abs(l.real)})
+    return {"trajectory": traj, "experiment": Experiment(traj, volt), "names": names,
+            "modes_hz": modes,
+            "before": crb(np.asarray(F0)), "after": crb(np.asarray(F1)),
+            "fisher": np.asarray(F1), "history": hist,
+            "feasibility": d.feasibility(a_opt, b_opt, y1[:period_n]) | {
+                "saturated_fraction_all": float(np.mean(np.abs(np.asarray(y1)[:, 6:9])
+                                                       >= d.umax * (1 - 1e-9)))},
+            "outputs": np.asarray(y1), "t": np.asarray(t_all), "sigma": np.asarray(d.sigma),
+            "n_sub": d.n_sub, "wall_s": time.perf_counter() - t0, "options": opts}
+
+
+__all__ = ["DesignOptions", "design"]
