@@ -159,8 +159,10 @@ def main(argv=None) -> int:
     res["design"] = {"wall_s": d["wall_s"], "feasibility": d["feasibility"],
                      "predicted_rel_std_pct": dict(zip(names, (100 * d["after"]).tolist())),
                      "before_rel_std_pct": dict(zip(names, (100 * d["before"]).tolist())),
-                     "identifiable_predicted": int(np.sum(d["after"] <= TARGET_REL_STD))}
-    print(f"design: {d['wall_s']:.0f} s, predicted within 2 %: {res['design']['identifiable_predicted']}/24",
+                     "identifiable_predicted": int(np.sum(d["after"] <= TARGET_REL_STD)),
+                     "identifiable_before": int(np.sum(d["before"] <= TARGET_REL_STD))}
+    print(f"design: {d['wall_s']:.0f} s, predicted within 2 %: {res['design']['identifiable_before']}/24 "
+          f"before, {res['design']['identifiable_predicted']}/24 designed",
           flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="robotau-design-"))
     exc_csv, _ = save_experiment(tmp / "exc.csv", d)
