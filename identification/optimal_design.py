@@ -51,7 +51,7 @@ from robotau_jax.params import Params
 from .experiment import TARGET_REL_STD, Experiment, Multisine, crb
 from .parametrization import BASE_GROUPS_UNKNOWN, group_name, scale_groups
 from .progress import log, progress_bar
-from .recording import OUTPUTS, noise_sigmas
+from .recording import OUTPUTS, controller_cycles, noise_sigmas
 from .replay import LoopSetup, _closed_loop_jacobian, closed_loop_fixed, substeps
 from .statistics import highpass
 from .synthesis import (WORKSPACE_CENTRE, FourierTrajectory, RecordOptions, _encoder_resolution,
@@ -104,11 +104,10 @@ class _Design:
         res = _encoder_resolution(ro)
         self.cycles = 0
         if opts.controller_period is not None:
-            h = 1.0 / opts.sample_rate
-            self.cycles = int(round(h / opts.controller_period))
-            if self.cycles < 1 or abs(self.cycles * opts.controller_period - h) > 1e-6 * h:
-                raise ValueError(f"design: --controller-period {opts.controller_period:g} s must divide "
-                                 f"the sample period {h:g} s")
+            try:
+                self.cycles = controller_cycles(1.0 / opts.sample_rate, opts.controller_period)
+            except ValueError as e:
+                raise ValueError(f"design: --controller-period: {e}") from None
         meta = {"encoder_resolution": res, "voltage_noise_std": ro.voltage_noise_std,
                 "motor_to_link_ratio": np.asarray(motor_to_link_ratio(p)).tolist()}
         if self.cycles:

@@ -271,6 +271,15 @@ def _check_sidecar(path: Path, side: Path, cols: dict, meta: dict) -> None:
 VELOCITY_ESTIMATES = {"continuous": ("exact",), "sampled": ("difference",)}
 
 
+def controller_cycles(h: float, period: float) -> int:
+    """Controller cycles per logged sample of period ``h``: ``period`` must divide it."""
+    n = int(round(h / period))
+    if n < 1 or abs(n * period - h) > 1e-6 * h:
+        raise ValueError(f"the controller period {period:g} s must divide the sample period {h:g} s "
+                         "(1, 2, 3, ... controller cycles per logged sample)")
+    return n
+
+
 def _check_timing(side: Path, ctrl: dict, t: np.ndarray) -> None:
     """The controller's timing keys: ``sample_period_s`` (absent: continuous), ``delay_samples``
     (0 or 1 controller periods) and ``velocity`` (how the derivative's speed is obtained)."""
@@ -280,12 +289,10 @@ def _check_timing(side: Path, ctrl: dict, t: np.ndarray) -> None:
         if not _is_number(Tc) or not Tc > 0:
             raise DataError(f"{side}: controller sample_period_s must be a positive number; got {Tc!r}")
         if t.size >= 2:
-            h = float(np.median(np.diff(t)))
-            n = round(h / Tc)
-            if n < 1 or abs(n * Tc - h) > 1e-6 * h:
-                raise DataError(f"{side}: controller sample_period_s = {Tc:g} s must divide the "
-                                f"recording's sample period {h:g} s (1, 2, 3, ... controller cycles "
-                                "per logged sample)")
+            try:
+                controller_cycles(float(np.median(np.diff(t))), Tc)
+            except ValueError as e:
+                raise DataError(f"{side}: controller sample_period_s: {e}") from None
     d = ctrl.get("delay_samples", 0)
     if d not in (0, 1) or isinstance(d, bool) or (d and Tc is None):
         raise DataError(f"{side}: controller delay_samples must be 0 or 1 (controller periods, "

@@ -26,7 +26,7 @@ from robotau_jax.references import AbstractReference, SampledReference
 from robotau_jax.simulate import simulate
 
 from .io import DataError
-from .recording import EXC_COLS, REF_COLS, Recording, vec3
+from .recording import EXC_COLS, REF_COLS, Recording, controller_cycles, vec3
 
 # Sample-aligned fixed steps (:func:`closed_loop_fixed`): RK4 substeps per sample, as many as
 # make dt·|λ|max ≤ H_LAMBDA for the fastest closed-loop mode at the start (9 on the shipped
@@ -93,20 +93,17 @@ def loop_setup(rec: Recording, p: Params) -> LoopSetup:
                if "motor_to_link_ratio" in rec.meta else None),
         u_exc=(jnp.asarray(np.column_stack([rec.columns[k] for k in EXC_COLS]))
                if EXC_COLS[0] in rec.columns else None),
-        **controller_timing(c, float(np.median(np.diff(t))), side))
+        **controller_timing(c, float(np.median(np.diff(t)))))
 
 
-def controller_timing(c: dict, h: float, where: str) -> dict:
-    """``cycles`` and ``delay`` of :class:`LoopSetup` from a sidecar's controller entry:
-    ``sample_period_s`` absent means a continuous controller."""
+def controller_timing(c: dict, h: float) -> dict:
+    """``cycles`` and ``delay`` of :class:`LoopSetup` from a sidecar's controller entry (checked
+    by :func:`identification.recording.load_recording`): ``sample_period_s`` absent means a
+    continuous controller."""
     Tc = c.get("sample_period_s")
     if Tc is None:
         return {"cycles": 0, "delay": 0}
-    cycles = int(round(h / Tc))
-    if cycles < 1 or abs(cycles * Tc - h) > 1e-6 * h:
-        raise DataError(f"{where}: controller sample_period_s = {Tc:g} s must divide the recording's "
-                        f"sample period {h:g} s (the drive runs 1, 2, 3, ... cycles per logged sample)")
-    return {"cycles": cycles, "delay": int(c.get("delay_samples", 0))}
+    return {"cycles": controller_cycles(h, Tc), "delay": int(c.get("delay_samples", 0))}
 
 
 def closed_loop(model, p: Params, setup: LoopSetup, *, adjoint=None, rtol: float = SIM_RTOL,

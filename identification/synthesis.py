@@ -26,7 +26,8 @@ from robotau_jax.models import Lagrange
 from robotau_jax.params import Params
 
 from .parametrization import BASE_GROUPS_UNKNOWN, scale_groups
-from .recording import EXC_COLS, FORMAT, LINK_COLS, MOTOR_COLS, REF_COLS, U_COLS, noise_sigmas
+from .recording import (EXC_COLS, FORMAT, LINK_COLS, MOTOR_COLS, REF_COLS, U_COLS, controller_cycles,
+                        noise_sigmas)
 from .replay import (TRUTH_ATOL, TRUTH_RTOL, LoopSetup, closed_loop, closed_loop_fixed,
                      reference_velocity, substeps)
 
@@ -119,12 +120,10 @@ def _round_like_csv(x: np.ndarray) -> np.ndarray:
 def _cycles(opts: RecordOptions) -> int:
     if opts.controller_period is None:
         return 0
-    h = 1.0 / opts.sample_rate
-    n = int(round(h / opts.controller_period))
-    if n < 1 or abs(n * opts.controller_period - h) > 1e-6 * h:
-        raise ValueError(f"record: --controller-period {opts.controller_period:g} s must divide the "
-                         f"sample period {h:g} s (1, 2, 3, ... controller cycles per logged sample)")
-    return n
+    try:
+        return controller_cycles(1.0 / opts.sample_rate, opts.controller_period)
+    except ValueError as e:
+        raise ValueError(f"record: --controller-period: {e}") from None
 
 
 def _design_setup(p: Params, traj, t: np.ndarray, opts: RecordOptions,
@@ -233,6 +232,7 @@ def synthesize(p_true: Params, *, seed: int = 0, opts: RecordOptions | None = No
     encoders are quantized, the logged voltages carry ADC noise.
     """
     opts = opts or RecordOptions()
+    _cycles(opts)                                # a controller period that fits, before any work
     model = model or Lagrange()
     rng = np.random.default_rng(seed)
     n = int(round(opts.duration * opts.sample_rate)) + 1

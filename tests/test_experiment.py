@@ -156,4 +156,7 @@ def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
     bad.with_suffix(".json").write_text(json.dumps({"format": "robotau-experiment/1", "reference": {"a": [1]}}))
     rc, d = run_cli("record", "--params", str(TRUTH), "--excitation", str(bad), "--out", str(tmp_path / "r2.csv"))
     assert rc == 2 and "reference" in d["error"]
+    rc, d = run_cli("record", "--params", str(TRUTH), "--rate", "1000", "--controller-period", "0.0003",
+                    "--out", str(tmp_path / "rec.csv"))
+    assert rc == 2 and "must divide" in d["error"]
     assert not (tmp_path / "rec.csv").exists() and not (tmp_path / "r2.csv").exists()
