@@ -140,9 +140,9 @@ def test_highpass_removes_slow_wander_and_keeps_white_noise():
 
 
 def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
-    rc, d = run_cli("design", "--out", str(tmp_path / "exc.txt"))
+    rc, d = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "exc.txt"))
     assert rc == 2 and ".csv" in d["error"]
-    rc, d = run_cli("design", "--out", str(tmp_path / "exc.csv"), "--margin", "0.6")
+    rc, d = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "exc.csv"), "--margin", "0.6")
     assert rc == 2 and "--margin" in d["error"]
     lonely = tmp_path / "lonely.csv"
     lonely.write_text("t,theta_ref,r_ref,z_ref\n0,1,0.5,0.5\n")

@@ -18,8 +18,9 @@ def register(subparsers, parent):
                     "joint limits (with a margin), speed limits and the voltage limit. Writes "
                     "EXC.csv (the signals a controller replays) and EXC.json (the series, the "
                     "predicted Cramer-Rao standard deviation of every group before and after).")
-    p.add_argument("--params", default=None, help="parameters the design is evaluated at, JSON "
-                                                   "{name: value} over --preset (default: --preset)")
+    p.add_argument("--params", required=True,
+                   help="the parameters to design for (your best estimate: RESULT.json of identify, "
+                        "or JSON {name: value} over --preset)")
     p.add_argument("--preset", default="thesis_tables")
     p.add_argument("--out", required=True, help="EXC.csv (its sidecar EXC.json is written next to it)")
     p.add_argument("--plot", default=None, help="FIG.png: excitation, its spectrum against the modes, "
@@ -51,7 +52,7 @@ def register(subparsers, parent):
 
 
 def cmd_design(args):
-    from robotau_jax.params import load_params, preset
+    from robotau_jax.params import load_params
 
     from identification.experiment import save_experiment
     from identification.optimal_design import DesignOptions, design
@@ -62,7 +63,7 @@ def cmd_design(args):
         raise CLIError(f"--out {args.out}: expected a .csv path (the sidecar gets the same stem, .json)")
     if args.margin >= 0.5:
         raise CLIError(f"--margin {args.margin:g}: must be below 0.5 (a fraction of each joint's range)")
-    p = load_params(args.params, base=args.preset) if args.params else preset(args.preset)
+    p = load_params(args.params, base=args.preset)
     period = None if args.continuous else (args.controller_period or 1.0 / args.rate)
     samples = args.duration * args.rate
     O.check_samples(samples, "--duration × --rate")
@@ -75,7 +76,7 @@ def cmd_design(args):
     res = design(p, opts, progress=not (args.no_progress or getattr(args, "json", False)))
     if args.plot:
         plot_experiment(args.plot, res)
-    csv, side = save_experiment(args.out, res, protect=[args.params] if args.params else [])
+    csv, side = save_experiment(args.out, res, protect=[args.params])
     before = int(sum(b <= 0.02 for b in res["before"]))
     after = int(sum(a <= 0.02 for a in res["after"]))
     obj = {"experiment": str(csv), "sidecar": str(side), "wall_time_s": res["wall_s"],
