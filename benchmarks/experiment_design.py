@@ -78,7 +78,7 @@ def limits(p, opts: DesignOptions, exp, names) -> dict:
     the design point, as recorded and with one resource changed: the duration ×4 (the
     information of a periodic experiment grows with its periods), encoders 4× finer (motor and
     link; the controller's quantization jitter shrinks with them), ADC noise on the voltages
-    ÷4. From the Fisher matrix split by signal (identification.experiment._Design.fisher_blocks)."""
+    ÷4. From the Fisher matrix split by signal (identification.optimal_design._Design.fisher_blocks)."""
     import jax.numpy as jnp
 
     from identification.recording import OUTPUTS, U_COLS

@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 from .io import DataError, check_outputs, read_json, write_json, write_table
@@ -19,6 +20,12 @@ from .synthesis import FourierTrajectory
 EXPERIMENT_FORMAT = "robotau-experiment/1"
 TARGET_REL_STD = 0.02
 N_LINES = 20               # multisine lines per joint, log-spaced up to 0.4 × the sample rate
+
+
+def multisine(freqs, phases, amplitudes, t):
+    """``u_j(t) = Σ_f A_jf·cos(2πf·t + φ_jf)`` (traceable): ``(n, 3)``."""
+    arg = 2 * jnp.pi * t[:, None, None] * freqs[None, None, :] + phases[None]
+    return jnp.sum(amplitudes[None] * jnp.cos(arg), axis=2)
 
 
 @dataclass
@@ -32,8 +39,8 @@ class Multisine:
     amplitudes: np.ndarray     # (3, F) [V]
 
     def __call__(self, t) -> np.ndarray:
-        arg = 2 * np.pi * np.asarray(t, float)[:, None, None] * self.freqs[None, None, :] + self.phases[None]
-        return np.sum(self.amplitudes[None] * np.cos(arg), axis=2)
+        return np.asarray(multisine(jnp.asarray(self.freqs), jnp.asarray(self.phases),
+                                    jnp.asarray(self.amplitudes), jnp.asarray(t, float)))
 
     @staticmethod
     def lines(period: float, sample_rate: float, n: int = N_LINES) -> np.ndarray:
@@ -151,4 +158,4 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
 
 
 __all__ = ["EXPERIMENT_FORMAT", "Experiment", "Multisine", "TARGET_REL_STD", "crb", "load_experiment",
-           "save_experiment"]
+           "multisine", "save_experiment"]

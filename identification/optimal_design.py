@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
@@ -48,14 +48,14 @@ from robotau_jax.equilibrium import hold_voltage
 from robotau_jax.models import Lagrange
 from robotau_jax.params import Params
 
-from .experiment import TARGET_REL_STD, Experiment, Multisine, crb
+from .experiment import TARGET_REL_STD, Experiment, Multisine, crb, multisine
 from .parametrization import BASE_GROUPS_UNKNOWN, group_name, scale_groups
 from .progress import log, progress_bar
 from .recording import OUTPUTS, controller_cycles, noise_sigmas
 from .replay import LoopSetup, _closed_loop_jacobian, closed_loop_fixed, substeps
 from .statistics import highpass
 from .synthesis import (WORKSPACE_CENTRE, FourierTrajectory, RecordOptions, _encoder_resolution,
-                        fourier_series)
+                        fourier_series, saturated_fraction)
 
 PENALTY = 1e4
 
@@ -75,11 +75,7 @@ class DesignOptions:
     voltage: bool = True                          # design a multisine voltage too (sampled-data PID)
     highpass_hz: float | None = None              # the information of residuals high-passed above this
     seed: int = 0
-    record: RecordOptions = None                  # controller gains, sensors, noise (RecordOptions' defaults)
-
-    def __post_init__(self):
-        if self.record is None:
-            self.record = RecordOptions()
+    record: RecordOptions = field(default_factory=RecordOptions)   # controller gains, sensors, noise
 
 
 def _fourier(a, b, period, centre, t):
@@ -123,8 +119,9 @@ class _Design:
         self.freqs = jnp.asarray(Multisine.lines(self.period, opts.sample_rate))
         self.phases = jnp.asarray(Multisine.schroeder(np.asarray(self.freqs)))
         self.with_voltage = bool(opts.voltage and self.cycles)
-        setup = self.setup(*self._init_coeffs(np.random.default_rng(0))[:2])
-        self.n_sub = substeps(self.model, p, setup)
+        # the substeps depend on the closed loop at the start, the workspace centre at rest
+        still = jnp.zeros((3, opts.n_harmonics))
+        self.n_sub = substeps(self.model, p, self.setup(still, still))
 
     def _init_coeffs(self, rng):
         tr = FourierTrajectory.random(rng, self.period, self.opts.n_harmonics)
@@ -134,8 +131,7 @@ class _Design:
         return jnp.asarray(tr.a * shrink[:, None]), jnp.asarray(tr.b * shrink[:, None]), tr
 
     def voltage(self, v, t):
-        arg = 2 * jnp.pi * t[:, None, None] * self.freqs[None, None, :] + self.phases[None]
-        return jnp.sum(jnp.exp(v)[None] * jnp.cos(arg), axis=2)
+        return multisine(self.freqs, self.phases, jnp.exp(v), t)
 
     def setup(self, a, b, v=None, t=None):
         t = self.t if t is None else t
@@ -160,38 +156,31 @@ class _Design:
                                  n_sub=self.n_sub)
         return y
 
-    def fisher(self, a, b, v=None, t=None):
-        """F = JᵀJ of the noise-scaled outputs over ``t`` and the simulated outputs."""
+    def sensitivities(self, a, b, v=None, t=None):
+        """``J = ∂(y/σ)/∂z`` as identification sees it (``identify --highpass``), ``(n, 9, P)``,
+        by forward mode, and the simulated outputs ``y`` ``(n, 9)``."""
         z = jnp.zeros(len(self.groups))
 
         def scaled(zz):
             y = self.outputs(zz, a, b, v, t)
-            return (y / self.sigma).ravel(), y
+            return y / self.sigma, y
 
-        basis = jnp.eye(z.shape[0])
-        (r, y), (cols, _) = jax.vmap(lambda v: jax.jvp(scaled, (z,), (v,)), out_axes=((None, None), 1))(basis)
-        cols = self._filtered(cols, y.shape[0])
-        return cols.T @ cols, y
+        (_, y), (J, _) = jax.vmap(lambda e: jax.jvp(scaled, (z,), (e,)),
+                                  out_axes=((None, None), 2))(jnp.eye(z.shape[0]))
+        if self.opts.highpass_hz:
+            J = highpass(J, max(1, int(round(self.opts.sample_rate / self.opts.highpass_hz))))
+        return J, y
 
-    def _filtered(self, cols, n):
-        """Sensitivities as identification sees them (``identify --highpass``)."""
-        if not self.opts.highpass_hz:
-            return cols
-        w = max(1, int(round(self.opts.sample_rate / self.opts.highpass_hz)))
-        return highpass(cols.reshape(n, len(OUTPUTS), -1), w).reshape(cols.shape)
+    def fisher(self, a, b, v=None, t=None):
+        """F = JᵀJ of the noise-scaled outputs over ``t``, and the simulated outputs."""
+        J, y = self.sensitivities(a, b, v, t)
+        return jnp.einsum("nsi,nsj->ij", J, J), y
 
     def fisher_blocks(self, a, b, v=None, t=None):
         """The Fisher matrix split by signal, ``(9, P, P)`` in the order of ``OUTPUTS``: another
         noise level of signal s scales its block by (σ_s/σ_s')²."""
-        z = jnp.zeros(len(self.groups))
-
-        def scaled(zz):
-            return (self.outputs(zz, a, b, v, t) / self.sigma).ravel()
-
-        cols = jax.vmap(lambda e: jax.jvp(scaled, (z,), (e,))[1], out_axes=1)(jnp.eye(z.shape[0]))
-        n = cols.shape[0] // len(OUTPUTS)
-        cols = self._filtered(cols, n).reshape(n, len(OUTPUTS), z.shape[0])
-        return jnp.einsum("nsi,nsj->sij", cols, cols)
+        J, _ = self.sensitivities(a, b, v, t)
+        return jnp.einsum("nsi,nsj->sij", J, J)
 
     def penalty(self, a, b, y):
         q, qd, _ = _fourier(a, b, self.period, self.centre, self.t)
@@ -218,7 +207,7 @@ class _Design:
         return {"inside_limits": bool(np.all(q >= self.lo + self.opts.margin * rng_ - 1e-12)
                                       and np.all(q <= self.hi - self.opts.margin * rng_ + 1e-12)),
                 "max_speed": np.max(np.abs(qd), axis=0).tolist(),
-                "saturated_fraction": float(np.mean(np.abs(y[:, 6:9]) >= self.umax * (1 - 1e-9))),
+                "saturated_fraction": saturated_fraction(y[:, 6:9], self.umax),
                 "peak_voltage_fraction": (np.max(np.abs(y[:, 6:9]), axis=0) / self.umax).tolist()}
 
 
@@ -233,9 +222,9 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
     period_n = int(round(opts.duration / opts.periods * opts.sample_rate)) + 1
     t_period = np.arange(period_n) / opts.sample_rate
     d = _Design(p, opts, t_period)
-    a, b, _ = d._init_coeffs(np.random.default_rng(opts.seed))
-    scale = jnp.maximum(jnp.sqrt(jnp.mean(a ** 2 + b ** 2, axis=1, keepdims=True)), 1e-9)
-    x = {"a": a / scale, "b": b / scale}
+    a0, b0, _ = d._init_coeffs(np.random.default_rng(opts.seed))
+    scale = jnp.maximum(jnp.sqrt(jnp.mean(a0 ** 2 + b0 ** 2, axis=1, keepdims=True)), 1e-9)
+    x = {"a": a0 / scale, "b": b0 / scale}
     if d.with_voltage:
         x["v"] = d.init_voltage()
     v0 = x.get("v")
@@ -259,7 +248,7 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
             hist.append({"iteration": it, "objective": val, "information": info, "feasible": ok,
                          "elapsed_s": time.perf_counter() - t0})
             if ok and (best is None or info > best[0]):
-                best = (info, jax.tree_util.tree_map(lambda v: v, x))
+                best = (info, x)
             if not all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(g)):
                 log(f"design: non-finite gradient at iteration {it}; stopping with the best so far")
                 break
@@ -275,7 +264,6 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
                            "period (fewer --periods), a larger --max-speed or fewer --harmonics")
     a_opt, b_opt = best[1]["a"] * scale, best[1]["b"] * scale
     v_opt = best[1].get("v")
-    a0, b0, _ = d._init_coeffs(np.random.default_rng(opts.seed))
     # the bound of the whole experiment, at the start and at the design
     n_all = int(round(opts.duration * opts.sample_rate)) + 1
     t_all = jnp.asarray(np.arange(n_all) / opts.sample_rate)
@@ -294,8 +282,7 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
             "before": crb(np.asarray(F0)), "after": crb(np.asarray(F1)),
             "fisher": np.asarray(F1), "history": hist,
             "feasibility": d.feasibility(a_opt, b_opt, y1[:period_n]) | {
-                "saturated_fraction_all": float(np.mean(np.abs(np.asarray(y1)[:, 6:9])
-                                                       >= d.umax * (1 - 1e-9)))},
+                "saturated_fraction_all": saturated_fraction(np.asarray(y1)[:, 6:9], d.umax)},
             "outputs": np.asarray(y1), "t": np.asarray(t_all), "sigma": np.asarray(d.sigma),
             "n_sub": d.n_sub, "wall_s": time.perf_counter() - t0, "options": opts}
 

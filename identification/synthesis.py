@@ -112,6 +112,11 @@ class RecordOptions:
     extra: dict = field(default_factory=dict)
 
 
+def saturated_fraction(u, umax) -> float:
+    """Share of the samples at which a voltage ``u`` (n, 3) sits at its limit ``umax`` (3,)."""
+    return float(np.mean(np.abs(np.asarray(u)) >= np.asarray(umax) * (1 - 1e-9)))
+
+
 def _round_like_csv(x: np.ndarray) -> np.ndarray:
     """Values exactly as ``write_table`` will store them (``%.10g``)."""
     return np.array([float(f"{v:.10g}") for v in np.ravel(x)]).reshape(np.shape(x))
@@ -191,7 +196,7 @@ def _choose_excitation(model, p_design: Params, t, opts: RecordOptions, umax, si
         y, ok = sim(p_design, setup)
         y = np.asarray(y)
         link = y[:, 3:6]
-        sat = float(np.mean(np.abs(y[:, 6:9]) >= umax * (1 - 1e-9)))
+        sat = saturated_fraction(y[:, 6:9], umax)
         entry = {"candidate": c, "ok": bool(ok), "saturated_fraction": sat}
         feasible = bool(ok) and np.all(link >= lo) and np.all(link <= hi) and sat < 0.05
         if feasible and opts.candidates > 0:
@@ -264,7 +269,7 @@ def synthesize(p_true: Params, *, seed: int = 0, opts: RecordOptions | None = No
     if not bool(ok):
         raise RuntimeError("record: the closed-loop simulation of the true parameters failed")
     if opts.excitation is not None:
-        entry["saturated_fraction"] = float(np.mean(np.abs(np.asarray(y)[:, 6:9]) >= umax * (1 - 1e-9)))
+        entry["saturated_fraction"] = saturated_fraction(np.asarray(y)[:, 6:9], umax)
     cols = _measure(np.asarray(y), setup, t, res, offsets, opts, rng)
     if u_exc is not None:
         cols.update({c: u_exc[:, k] for k, c in enumerate(EXC_COLS)})
