@@ -2,8 +2,8 @@ r"""The shipped recording fitted in CasADi, the way its own examples do it, and 
 
     python benchmarks/casadi_fit.py [--substeps N] [--codegen] [--json-out benchmarks/casadi_fit.json]
 
-``--substeps`` defaults to what ``identify`` picks at the start (``replay.substeps``: 13 with
-``H_LAMBDA = 0.65``); another value makes the CasADi side solve a different discretization
+``--substeps`` defaults to what ``identify`` picks at the start (``replay.substeps``: 9 with
+``H_LAMBDA = 1``); another value makes the CasADi side solve a different discretization
 (a warning says so). ``--codegen`` also times CasADi's generated C (gcc -O1, about a minute of
 compiling on 2 cores). Results: ``--json-out``, and the tables of
 ``docs/identification_speed.md`` on stdout (``--from-json`` prints them again).
@@ -29,10 +29,10 @@ CasADi side, as ``docs/examples/python/sysid.py`` does it: an RK4 ``Function`` o
 ``n_sub`` of them called in one sample ``Function``, ``expand()``-ed to SX, ``mapaccum`` over the
 samples (an MX graph of the SX virtual machine), the exact Jacobian by ``jacobian``; then a plain
 Levenberg–Marquardt loop in NumPy on CasADi's residual and Jacobian: the same iteration as
-:mod:`identification.lm` (Levenberg damping relative to max diag JᵀJ, Nielsen's update) and the
-same stop rule (:func:`identification.solve.converged`), so the two sides take the same steps and
-only the residual/Jacobian machinery differs. The Jacobian is not recomputed after a rejected
-step (``identify`` recomputes it every iteration).
+:mod:`identification.lm` (Levenberg damping relative to max diag JᵀJ, Nielsen's update,
+geodesic acceleration from one probe of the residuals, up to ``TRIES`` damped steps per
+Jacobian) and the same stop rule (:func:`identification.solve.converged`), so the two sides take
+the same steps and only the residual/Jacobian machinery differs.
 
 Our side: ``identify(csv, estimate="unknown", init=<that start>, n_starts=1, max_iter=150)``,
 first call in the process (compilation included), iteration times from its callback.
@@ -73,6 +73,7 @@ except ImportError:                                   # pragma: no cover
 
 from benchmarks.numpy_model import numpy_params  # noqa: E402
 from identification import solve  # noqa: E402
+from identification.lm import ACCEL_H, ACCEL_MAX, LAMBDA0, LAMBDA_RANGE, RHO_MIN, TRIES  # noqa: E402
 from identification.identify import Problem, identify  # noqa: E402
 from identification.parametrization import (BASE_GROUPS_UNKNOWN, group_initial_values,  # noqa: E402
                                             group_name)
@@ -92,8 +93,6 @@ NAMES = [group_name(g) for g in GROUPS]
 # the 8 groups of each drive, in BASE_GROUPS_UNKNOWN's order, as the model's coefficients
 SLOTS = ("J1", "J2", "J3", "c1", "c2", "c3", "KT1", "KT2")
 W_PRIOR = 1.0 / solve.PRIOR_SIGMA
-# identification.lm, repeated here for the NumPy loop
-LAMBDA0, RHO_MIN, LAMBDA_RANGE = 1e-3, 1e-4, (1e-12, 1e12)
 
 
 # --- the start of `robotau demo` -------------------------------------------------------------
@@ -306,7 +305,9 @@ class CasadiFit:
 
 
 def lm_numpy(fit: CasadiFit, z0: np.ndarray, max_iter: int, compiled: bool = False) -> dict:
-    """identification.lm.step in NumPy (one start), stopped by identification.solve.converged."""
+    """identification.lm.step in NumPy (one start), stopped by identification.solve.converged:
+    an iteration is one Jacobian and up to TRIES damped steps, each a probe of the residuals
+    at z + h·v for the geodesic acceleration and, if that is small enough, a trial at z + δ."""
     m = fit.m
     z = np.asarray(z0, float).copy()
     lam, nu, rejections, step = LAMBDA0, 2.0, 0, math.inf
@@ -314,14 +315,12 @@ def lm_numpy(fit: CasadiFit, z0: np.ndarray, max_iter: int, compiled: bool = Fal
     hist_z = [z[None].copy()]
     it_times, n_jac, n_res = [], 0, 0
     t_start = time.perf_counter()
-    r = J = None
     it = 0
     done_at = -1
     while it < max_iter and done_at < 0:
         t_it = time.perf_counter()
-        if J is None:
-            r, J = fit.residual_jacobian(z, compiled)
-            n_jac += 1
+        r, J = fit.residual_jacobian(z, compiled)
+        n_jac += 1
         if not hist_loss:
             hist_loss.append(np.array([0.5 * float(r[:m] @ r[:m])]))
         g = J.T @ r
@@ -329,26 +328,35 @@ def lm_numpy(fit: CasadiFit, z0: np.ndarray, max_iter: int, compiled: bool = Fal
         w, V = np.linalg.eigh(H)
         keep = w > np.finfo(float).eps * z.size * max(w.max(), 0.0)
         dec = 0.5 * float(np.sum((V.T @ g)[keep] ** 2 / w[keep]))
-        damping = lam * np.max(np.diag(H))
-        try:
-            delta = np.linalg.solve(H + damping * np.eye(z.size), -g)
-        except np.linalg.LinAlgError:
-            delta = np.full(z.size, np.nan)
-        finite = bool(np.all(np.isfinite(delta)))
-        r_try = fit.residual(z + delta, compiled) if finite else np.full_like(r, np.inf)
-        n_res += finite
-        cost, cost_try = 0.5 * r @ r, 0.5 * r_try @ r_try
-        predicted = -(g @ delta + 0.5 * delta @ H @ delta)
-        rho = (cost - cost_try) / (predicted if predicted > 0 else math.inf)
-        ok = bool(np.isfinite(cost_try) and finite and rho > RHO_MIN)
-        if ok:
-            lam = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-            nu, rejections = 2.0, 0
-            z, r, J = z + delta, r_try, None
-        else:
-            lam, nu, rejections = lam * nu, 2.0 * nu, rejections + 1
-        lam = min(max(lam, LAMBDA_RANGE[0]), LAMBDA_RANGE[1])
-        step = float(np.max(np.abs(np.where(np.isfinite(delta), delta, np.inf))))
+        cost = 0.5 * r @ r
+        ok = False
+        for _ in range(TRIES):
+            A = H + lam * np.max(np.diag(H)) * np.eye(z.size)
+            v = np.linalg.solve(A, -g)
+            r_h = fit.residual(z + ACCEL_H * v, compiled)
+            n_res += 1
+            r_vv = (2.0 / ACCEL_H) * ((r_h - r) / ACCEL_H - J @ v)
+            a = np.linalg.solve(A, -(J.T @ r_vv))
+            delta = v + 0.5 * a
+            if not (np.all(np.isfinite(delta)) and 2.0 * np.linalg.norm(a) <= ACCEL_MAX * np.linalg.norm(v)):
+                lam, nu, step = lam * nu, 2.0 * nu, math.inf
+                lam = min(max(lam, LAMBDA_RANGE[0]), LAMBDA_RANGE[1])
+                continue
+            r_try = fit.residual(z + delta, compiled)
+            n_res += 1
+            step = float(np.max(np.abs(delta)))
+            predicted = -(g @ v + 0.5 * v @ H @ v)
+            rho = (cost - 0.5 * r_try @ r_try) / (predicted if predicted > 0 else math.inf)
+            ok = bool(np.isfinite(r_try @ r_try) and rho > RHO_MIN)
+            if ok:
+                lam, nu = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 2.0
+            else:
+                lam, nu = lam * nu, 2.0 * nu
+            lam = min(max(lam, LAMBDA_RANGE[0]), LAMBDA_RANGE[1])
+            if ok:
+                z, r = z + delta, r_try
+                break
+        rejections = 0 if ok else rejections + 1
         it += 1
         hist_loss.append(np.array([0.5 * float(r[:m] @ r[:m])]))
         done = solve.converged(hist_loss, hist_z, z[None], np.array([ok]), np.array([step]),

@@ -6,7 +6,8 @@ Measures, in one process: building the problem (recording checks, replay setup, 
 count from the closed loop's eigenvalues), compiling the Levenberg–Marquardt iteration, one
 iteration, and its parts (the residuals alone; residuals and the 24 Jacobian columns by
 forward mode), against the same Jacobian through diffrax's adaptive Tsit5 at rtol 1e-8 (the
-integrator of record) and through diffrax with constant steps; then the whole `identify` run.
+integrator of record) and through diffrax with constant steps; then the whole `identify` run, and how far its answer is from the objective's minimum (the fit
+continued with the stop rule tightened; shifts in standard deviations).
 """
 
 from __future__ import annotations
@@ -29,10 +30,11 @@ sys.path.insert(0, str(ROOT))
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from identification import lm  # noqa: E402
+from identification import lm, solve  # noqa: E402
 from identification.identify import Problem, identify  # noqa: E402
 from identification.parametrization import BASE_GROUPS_UNKNOWN, parse_estimate  # noqa: E402
 from identification.recording import load_recording  # noqa: E402
+from identification.statistics import REL_STD_MAX, covariance  # noqa: E402
 from robotau_jax.params import load_params  # noqa: E402
 
 REC = ROOT / "data" / "robotau_synthetic_01.csv"
@@ -58,6 +60,25 @@ def timed(fn, *args, repeat: int = 3):
         jax.block_until_ready(fn(*args))
         best = min(best, time.perf_counter() - t)
     return first, best
+
+
+def distance_to_minimum(prob: Problem, out: dict, more: int = 40) -> dict:
+    """How far ``identify``'s answer is from the objective's minimum: the fit continued from it
+    with the stop rule tightened (decrement below 1e-8·σ̂², no stall test), then the shift of
+    every group in standard deviations of the covariance at that minimum."""
+    z_hat = np.log(np.asarray(out["starts"][out["best_start"]]["values"]) / prob.g0)
+    tight = solve.run(prob, z_hat[None], optimizer="lm", max_iter=more, lr=0.0, checkpoint=None,
+                      resume=False, progress=False, callback=None, fingerprint="",
+                      ftol=0.0, dtol=1e-8)
+    z_min = tight["Z"][0]
+    st = covariance(tight["final"]["J"][0], tight["final"]["r"][0])
+    shift = np.abs(z_hat - z_min) / st["std"]
+    ident = st["std"] < REL_STD_MAX
+    return {"more_iterations": int(tight["iterations"]),
+            "cost": float(out["fit"]["cost"]), "cost_at_minimum": float(tight["loss"][0]),
+            "identifiable": [n for n, k in zip(prob.names, ident) if k],
+            "largest_shift_identifiable_sigma": float(np.max(shift[ident])),
+            "largest_shift_sigma": float(np.max(shift[np.isfinite(shift)]))}
 
 
 def main(argv=None) -> int:
@@ -105,6 +126,7 @@ def main(argv=None) -> int:
     res["identify"] = {"total_s": time.perf_counter() - t, "iterations": out["iterations"],
                        "converged": out["converged"], "cost": out["fit"]["cost"],
                        "optimizer_s": out["optimizer_wall_time_s"]}
+    res["answer_vs_minimum"] = distance_to_minimum(prob, out)
     print(json.dumps(res, indent=2))
     Path(args.json_out).write_text(json.dumps(res, indent=2) + "\n")
     return 0

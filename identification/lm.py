@@ -1,20 +1,36 @@
-r"""One Levenberg–Marquardt iteration, as a pure function: the Jacobian, the damped step, its
-acceptance and the new damping, all in one traced computation (one host round trip per
-iteration, and ``vmap`` runs several starts in lockstep).
+r"""One Levenberg–Marquardt iteration with geodesic acceleration, as a pure function: the
+Jacobian, the damped step and its acceleration, the acceptance test (repeated with more damping
+until a step is taken) and the new damping, all in one traced computation (one host round trip
+per iteration, and ``vmap`` runs several starts in lockstep).
 
 At ``z`` with residuals ``r`` and Jacobian ``J`` (forward mode: one batched JVP per
 parameter, the same pass as the residuals):
 
-    g = Jᵀr,   H = JᵀJ,   (H + λ·max(diag H)·I)·δ = −g
-    ρ = (½‖r‖² − ½‖r(z + δ)‖²) / (−gᵀδ − ½δᵀHδ)          (actual over predicted reduction)
+    g = Jᵀr,   H = JᵀJ,   A = H + λ·max(diag H)·I
+    v = −A⁻¹g                                             (velocity: the damped Gauss–Newton step)
+    a = −A⁻¹Jᵀr_vv,   r_vv ≈ (2/h)·((r(z + h·v) − r)/h − J·v)   (geodesic acceleration, h = 0.1)
+    δ = v + ½a
+    ρ = (½‖r‖² − ½‖r(z + δ)‖²) / (−gᵀv − ½vᵀHv)           (actual over predicted reduction)
+
+Plain Gauss–Newton steps follow straight lines in parameter space; when the cost's valley is
+curved (weakly determined groups that trade off non-linearly against the others, as in every
+grey-box fit of a multi-mass drive) the trust region has to shrink to the valley's width and the
+fit crawls along it. The acceleration ``a`` is the second-order correction that bends the step
+along the valley's geodesic (Transtrum & Sethna, "Improvements to the Levenberg–Marquardt
+algorithm for nonlinear least-squares minimization", 2012); ``r_vv``, the second directional
+derivative of the residuals along ``v``, costs one residual evaluation by finite difference. A
+step is taken when ρ > 1e-4, the new cost is finite and ``2‖a‖ ≤ 0.75·‖v‖`` (the quadratic
+correction is small beside the step, i.e. the step is still inside the region where the
+second-order expansion holds).
 
 The damping is Levenberg's (a multiple of the identity, relative to H's largest diagonal
 entry) rather than Marquardt's diag(H): in log coordinates every parameter already has the
 same units, and diag(H) scaling lets the weakly determined groups take huge steps far from
-the optimum, where the fit then stalls. The step is taken when ρ > 1e-4 and the new cost is finite; the damping then follows
-Nielsen (1999): ``λ ← λ·max(1/3, 1 − (2ρ − 1)³)``, ``ν ← 2``; a rejected step gives
-``λ ← λ·ν``, ``ν ← 2ν``. A failed simulation shows up as non-finite or very large residuals,
-so its step is rejected and the damping grows.
+the optimum, where the fit then stalls. It follows Nielsen (1999): a taken step gives
+``λ ← λ·max(1/3, 1 − (2ρ − 1)³)``, ``ν ← 2``; a rejected one ``λ ← λ·ν``, ``ν ← 2ν``, and is
+retried at once from the same Jacobian, up to :data:`TRIES` times per iteration. A failed
+simulation shows up as non-finite or very large residuals, so its step is rejected and the
+damping grows.
 """
 
 from __future__ import annotations
@@ -27,12 +43,15 @@ import jax.numpy as jnp
 LAMBDA0 = 1e-3
 RHO_MIN = 1e-4
 LAMBDA_RANGE = (1e-12, 1e12)
+ACCEL_H = 0.1          # finite-difference step for r_vv, as a fraction of the velocity
+ACCEL_MAX = 0.75       # largest 2‖a‖/‖v‖ of a step that is taken
+TRIES = 4              # damped steps tried per Jacobian before the iteration gives up
 
 
 class LMState(NamedTuple):
     lam: jax.Array            # damping λ
     nu: jax.Array             # growth factor of λ after a rejection
-    rejections: jax.Array     # rejected steps in a row
+    rejections: jax.Array     # iterations in a row in which every step tried was rejected
     step: jax.Array           # largest |δ| of the last step tried
     decrement: jax.Array      # ½gᵀH⁺g at the last Jacobian: what a full Gauss–Newton step would gain
 
@@ -73,20 +92,45 @@ def step(fn, z, state: LMState, args):
     r, J = residual_and_jacobian(fn, z, args)
     g = J.T @ r
     H = J.T @ J
-    damping = state.lam * jnp.max(jnp.diag(H))
-    delta = jnp.linalg.solve(H + damping * jnp.eye(z.shape[0], dtype=z.dtype), -g)
-    r_try = fn(z + delta, args)
-    cost, cost_try = 0.5 * r @ r, 0.5 * r_try @ r_try
-    predicted = -(g @ delta + 0.5 * delta @ H @ delta)
-    rho = (cost - cost_try) / jnp.where(predicted > 0, predicted, jnp.inf)
-    ok = jnp.isfinite(cost_try) & jnp.all(jnp.isfinite(delta)) & (rho > RHO_MIN)
-    lam = jnp.where(ok, state.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3),
-                    state.lam * state.nu)
-    new = LMState(lam=jnp.clip(lam, *LAMBDA_RANGE), nu=jnp.where(ok, 2.0, 2.0 * state.nu),
+    cost = 0.5 * r @ r
+    eye = jnp.eye(z.shape[0], dtype=z.dtype)
+    scale = jnp.max(jnp.diag(H))
+
+    # One residual evaluation per pass, so that the simulation is traced (and compiled) once:
+    # a pass either probes z + h·v for the acceleration (``probe``) or evaluates the trial
+    # z + δ. A step whose acceleration is too large is rejected without its trial evaluation.
+    def attempt(c):
+        lam, nu, tries, probe, delta, r_next, taken = c
+        cho = jax.scipy.linalg.cho_factor(H + lam * scale * eye)
+        v = jax.scipy.linalg.cho_solve(cho, -g)
+        r_x = fn(z + jnp.where(probe, ACCEL_H * v, delta), args)
+        # probe pass: the acceleration and the step δ = v + ½a
+        r_vv = (2.0 / ACCEL_H) * ((r_x - r) / ACCEL_H - J @ v)
+        a = jax.scipy.linalg.cho_solve(cho, -(J.T @ r_vv))
+        d_new = v + 0.5 * a
+        usable = (jnp.all(jnp.isfinite(d_new))
+                  & (2.0 * jnp.linalg.norm(a) <= ACCEL_MAX * jnp.linalg.norm(v)))
+        # trial pass: actual over predicted reduction of the Gauss–Newton model of v
+        predicted = -(g @ v + 0.5 * v @ H @ v)
+        rho = (cost - 0.5 * r_x @ r_x) / jnp.where(predicted > 0, predicted, jnp.inf)
+        ok = jnp.isfinite(r_x @ r_x) & (rho > RHO_MIN)
+        rejected = jnp.where(probe, ~usable, ~ok)
+        taken = (~probe) & ok
+        lam_next = jnp.where(taken, lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3),
+                             jnp.where(rejected, lam * nu, lam))
+        return (jnp.clip(lam_next, *LAMBDA_RANGE), jnp.where(taken, 2.0, jnp.where(rejected, 2.0 * nu, nu)),
+                tries + (rejected | taken).astype(tries.dtype), probe & ~usable | ~probe,
+                jnp.where(probe, jnp.where(usable, d_new, jnp.inf), delta),
+                jnp.where(taken, r_x, r_next), taken)
+
+    carry = (state.lam, state.nu, jnp.array(0, jnp.int32), jnp.array(True), jnp.zeros_like(z), r,
+             jnp.array(False))
+    lam, nu, _, _, delta, r_next, ok = jax.lax.while_loop(
+        lambda c: (~c[-1]) & (c[2] < TRIES), attempt, carry)
+    new = LMState(lam=lam, nu=nu,
                   rejections=jnp.where(ok, 0, state.rejections + 1).astype(jnp.int32),
-                  step=jnp.max(jnp.abs(jnp.where(jnp.isfinite(delta), delta, jnp.inf))),
-                  decrement=decrement(g, H))
-    return jnp.where(ok, z + delta, z), new, ok, jnp.where(ok, r_try, r), r, J
+                  step=jnp.max(jnp.abs(delta)), decrement=decrement(g, H))
+    return jnp.where(ok, z + delta, z), new, ok, r_next, r, J
 
 
 __all__ = ["LMState", "decrement", "init", "residual_and_jacobian", "step"]

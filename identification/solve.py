@@ -30,7 +30,7 @@ BIG_RESIDUAL = float("inf")  # residual of a failed solve: LM rejects the step
 DEFAULT_MAX_ITER = 150       # starts off by ×3 converge in 20–67 iterations (docs/identification.md)
 PRIOR_SIGMA = 1.0            # weak log-normal prior on every group, centred at its initial guess
 STALL_ITERS = 6              # convergence: cost change over this many iterations ...
-FTOL = 0.5                   # ... below FTOL·σ̂²
+FTOL = 0.05                  # ... below FTOL·σ̂²
 XTOL = 1e-6                  # largest log-parameter change over STALL_ITERS iterations that counts as stopped
 DTOL = 0.005                 # or: Gauss–Newton decrement below DTOL·σ̂², i.e. within √(2·DTOL) = 0.1σ of the minimum
 OPTAX_MIN_ITER = 50
@@ -147,7 +147,7 @@ def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, opti
 def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, checkpoint: Path | None, resume: bool, progress: bool,
          callback: Callable | None, fingerprint: str, prior_center: np.ndarray | None = None,
          prior_sigma: float | None = None, residual_args=None, ftol: float | None = None,
-         xtol: float | None = None) -> dict:
+         xtol: float | None = None, dtol: float | None = None) -> dict:
     """Run every start in lockstep (vmapped) until each has converged or ``max_iter``; the
     prior on start i is centred at ``prior_center[i]``. With ``checkpoint``, the complete solver
     state of every start is saved after every iteration; ``resume`` continues from it exactly
@@ -156,8 +156,8 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
     ``residual_args``: a pytree of arrays the residuals depend on without being parameters
     (e.g. per-channel weights), passed as ``args=`` to ``problem.residual`` and
     ``problem.primal_residual``; traced, so that a new value does not recompile.
-    ``ftol``, ``xtol``: the stop rule's tolerances (:func:`converged`; default :data:`FTOL`,
-    :data:`XTOL`)."""
+    ``ftol``, ``xtol``, ``dtol``: the stop rule's tolerances (:func:`converged`; default
+    :data:`FTOL`, :data:`XTOL`, :data:`DTOL`)."""
     n, P = Z0.shape
     prior_sigma = PRIOR_SIGMA if prior_sigma is None else prior_sigma
     C = jnp.zeros((n, P)) if prior_center is None else jnp.asarray(prior_center)
@@ -181,6 +181,7 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
                                         residual_args),)
     ftol = FTOL if ftol is None else ftol
     xtol = XTOL if xtol is None else xtol
+    dtol = DTOL if dtol is None else dtol
 
     Z = jnp.asarray(Z0)
     it0 = 0
@@ -233,7 +234,7 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
             accepted = np.asarray(done)
             hist_loss.append(np.asarray(loss) / np.asarray(scale) ** 2)
             done = converged(hist_loss, hist_z, np.asarray(Z), accepted, np.asarray(proposal),
-                             np.asarray(rejections), problem.m, optimizer, ftol=ftol, xtol=xtol,
+                             np.asarray(rejections), problem.m, optimizer, ftol=ftol, xtol=xtol, dtol=dtol,
                              decrement=np.asarray(dec) if optimizer == "lm" else None)
             done_at = np.where((done_at < 0) & done, it, done_at)
             hist_z.append(np.asarray(Z))
