@@ -30,7 +30,7 @@ CasADi side, as ``docs/examples/python/sysid.py`` does it: an RK4 ``Function`` o
 samples (an MX graph of the SX virtual machine), the exact Jacobian by ``jacobian``; then a plain
 Levenberg–Marquardt loop in NumPy on CasADi's residual and Jacobian: the same iteration as
 :mod:`identification.lm` (Levenberg damping relative to max diag JᵀJ, Nielsen's update,
-geodesic acceleration from one probe of the residuals, up to ``TRIES`` damped steps per
+geodesic acceleration from the velocity's trial, up to ``TRIES`` damped steps per
 Jacobian) and the same stop rule (:func:`identification.solve.converged`), so the two sides take
 the same steps and only the residual/Jacobian machinery differs.
 
@@ -73,7 +73,7 @@ except ImportError:                                   # pragma: no cover
 
 from benchmarks.numpy_model import numpy_params  # noqa: E402
 from identification import solve  # noqa: E402
-from identification.lm import ACCEL_H, ACCEL_MAX, LAMBDA0, LAMBDA_RANGE, RHO_MIN, TRIES  # noqa: E402
+from identification.lm import ACCEL_MAX, LAMBDA0, LAMBDA_RANGE, RHO_GOOD, RHO_MIN, TRIES  # noqa: E402
 from identification.identify import Problem, identify  # noqa: E402
 from identification.parametrization import (BASE_GROUPS_UNKNOWN, group_initial_values,  # noqa: E402
                                             group_name)
@@ -306,8 +306,8 @@ class CasadiFit:
 
 def lm_numpy(fit: CasadiFit, z0: np.ndarray, max_iter: int, compiled: bool = False) -> dict:
     """identification.lm.step in NumPy (one start), stopped by identification.solve.converged:
-    an iteration is one Jacobian and up to TRIES damped steps, each a probe of the residuals
-    at z + h·v for the geodesic acceleration and, if that is small enough, a trial at z + δ."""
+    an iteration is one Jacobian and up to TRIES damped steps, each a trial of the velocity v
+    and, where the model did not hold well along it, of the accelerated step v + ½a."""
     m = fit.m
     z = np.asarray(z0, float).copy()
     lam, nu, rejections, step = LAMBDA0, 2.0, 0, math.inf
@@ -333,28 +333,35 @@ def lm_numpy(fit: CasadiFit, z0: np.ndarray, max_iter: int, compiled: bool = Fal
         for _ in range(TRIES):
             A = H + lam * np.max(np.diag(H)) * np.eye(z.size)
             v = np.linalg.solve(A, -g)
-            r_h = fit.residual(z + ACCEL_H * v, compiled)
-            n_res += 1
-            r_vv = (2.0 / ACCEL_H) * ((r_h - r) / ACCEL_H - J @ v)
-            a = np.linalg.solve(A, -(J.T @ r_vv))
-            delta = v + 0.5 * a
-            if not (np.all(np.isfinite(delta)) and 2.0 * np.linalg.norm(a) <= ACCEL_MAX * np.linalg.norm(v)):
-                lam, nu, step = lam * nu, 2.0 * nu, math.inf
-                lam = min(max(lam, LAMBDA_RANGE[0]), LAMBDA_RANGE[1])
-                continue
-            r_try = fit.residual(z + delta, compiled)
-            n_res += 1
-            step = float(np.max(np.abs(delta)))
             predicted = -(g @ v + 0.5 * v @ H @ v)
-            rho = (cost - 0.5 * r_try @ r_try) / (predicted if predicted > 0 else math.inf)
-            ok = bool(np.isfinite(r_try @ r_try) and rho > RHO_MIN)
+
+            def ratio(r_x):
+                c_x = 0.5 * r_x @ r_x
+                rho_x = (cost - c_x) / (predicted if predicted > 0 else math.inf)
+                return c_x, rho_x, bool(np.isfinite(c_x) and rho_x > RHO_MIN)
+            r_v = fit.residual(z + v, compiled)
+            n_res += 1
+            c_v, rho_v, ok_v = ratio(r_v)
+            chosen = (v, r_v, rho_v) if ok_v else None
+            if not (ok_v and rho_v >= RHO_GOOD):
+                a = np.linalg.solve(A, -(J.T @ (2.0 * (r_v - r - J @ v))))
+                d_acc = v + 0.5 * a
+                if np.all(np.isfinite(d_acc)) and 2.0 * np.linalg.norm(a) <= ACCEL_MAX * np.linalg.norm(v):
+                    r_a = fit.residual(z + d_acc, compiled)
+                    n_res += 1
+                    c_a, rho_a, ok_a = ratio(r_a)
+                    if ok_a and (not ok_v or c_a < c_v):
+                        chosen = (d_acc, r_a, rho_a)
+            ok = chosen is not None
+            step = float(np.max(np.abs(np.where(np.isfinite(v), v, np.inf)))) if not ok else \
+                float(np.max(np.abs(chosen[0])))
             if ok:
-                lam, nu = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 2.0
+                lam, nu = lam * max(1.0 / 3.0, 1.0 - (2.0 * chosen[2] - 1.0) ** 3), 2.0
             else:
                 lam, nu = lam * nu, 2.0 * nu
             lam = min(max(lam, LAMBDA_RANGE[0]), LAMBDA_RANGE[1])
             if ok:
-                z, r = z + delta, r_try
+                z, r = z + chosen[0], chosen[1]
                 break
         rejections = 0 if ok else rejections + 1
         it += 1

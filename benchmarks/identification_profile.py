@@ -6,8 +6,9 @@ Measures, in one process: building the problem (recording checks, replay setup, 
 count from the closed loop's eigenvalues), compiling the Levenberg–Marquardt iteration, one
 iteration, and its parts (the residuals alone; residuals and the 24 Jacobian columns by
 forward mode), against the same Jacobian through diffrax's adaptive Tsit5 at rtol 1e-8 (the
-integrator of record) and through diffrax with constant steps; then the whole `identify` run, and how far its answer is from the objective's minimum (the fit
-continued with the stop rule tightened; shifts in standard deviations).
+integrator of record) and through diffrax with constant steps; then the whole `identify` run, and how far its answer is from the objective's minimum (found
+independently by scipy's trust-region least squares from the answer; shifts in standard
+deviations).
 """
 
 from __future__ import annotations
@@ -62,23 +63,73 @@ def timed(fn, *args, repeat: int = 3):
     return first, best
 
 
-def distance_to_minimum(prob: Problem, out: dict, more: int = 40) -> dict:
-    """How far ``identify``'s answer is from the objective's minimum: the fit continued from it
-    with the stop rule tightened (decrement below 1e-8·σ̂², no stall test), then the shift of
-    every group in standard deviations of the covariance at that minimum."""
-    z_hat = np.log(np.asarray(out["starts"][out["best_start"]]["values"]) / prob.g0)
-    tight = solve.run(prob, z_hat[None], optimizer="lm", max_iter=more, lr=0.0, checkpoint=None,
-                      resume=False, progress=False, callback=None, fingerprint="",
-                      ftol=0.0, dtol=1e-8)
-    z_min = tight["Z"][0]
-    st = covariance(tight["final"]["J"][0], tight["final"]["r"][0])
-    shift = np.abs(z_hat - z_min) / st["std"]
-    ident = st["std"] < REL_STD_MAX
-    return {"more_iterations": int(tight["iterations"]),
-            "cost": float(out["fit"]["cost"]), "cost_at_minimum": float(tight["loss"][0]),
-            "identifiable": [n for n, k in zip(prob.names, ident) if k],
-            "largest_shift_identifiable_sigma": float(np.max(shift[ident])),
+def reference_minimum(prob: Problem, z_start: np.ndarray) -> dict:
+    """The objective's minimum found independently: scipy's trust-region least squares
+    (``method="trf"``, exact Jacobian, tolerances 1e-15) on the same residuals and prior from
+    ``z_start``, and the standard deviations of the covariance there."""
+    from scipy.optimize import least_squares
+
+    def fn(z):
+        return jnp.concatenate([prob.residual(z, forward=True), z])
+    fun = jax.jit(fn)
+    jac = jax.jit(jax.jacfwd(fn))
+    sol = least_squares(lambda z: np.asarray(fun(jnp.asarray(z))),
+                        z_start, jac=lambda z: np.asarray(jac(jnp.asarray(z))), method="trf",
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=400)
+    r = np.asarray(fun(jnp.asarray(sol.x)))[:prob.m]
+    st = covariance(np.asarray(jac(jnp.asarray(sol.x)))[:prob.m], r)
+    return {"z": sol.x, "std": st["std"], "cost": 0.5 * float(r @ r), "nfev": int(sol.nfev),
+            "status": int(sol.status)}
+
+
+def shifts(z: np.ndarray, ref: dict) -> dict:
+    """``|z − z_min|`` in standard deviations: the largest over the identifiable groups and
+    over every group with a finite σ."""
+    shift = np.abs(z - ref["z"]) / ref["std"]
+    ident = ref["std"] < REL_STD_MAX
+    return {"largest_shift_identifiable_sigma": float(np.max(shift[ident])),
             "largest_shift_sigma": float(np.max(shift[np.isfinite(shift)]))}
+
+
+def plain_levenberg(prob: Problem, max_iter: int = 400) -> dict:
+    """The same fit by Levenberg–Marquardt without the geodesic acceleration (``lm``'s damping,
+    Nielsen's update, the Jacobian kept after a rejected step), stopped by the same rule:
+    what the acceleration saves."""
+    def fn(z, a):
+        return jnp.concatenate([prob.residual(z, forward=True), z])
+    rj = jax.jit(lambda z: lm.residual_and_jacobian(fn, z, None))
+    f = jax.jit(lambda z: fn(z, None))
+    z = np.zeros(prob.P)
+    lam, nu, rejections, step = lm.LAMBDA0, 2.0, 0, math.inf
+    r, J = (np.asarray(x) for x in rj(jnp.asarray(z)))
+    hist_loss, hist_z = [np.array([0.5 * float(r[:prob.m] @ r[:prob.m])])], [z[None].copy()]
+    t = time.perf_counter()
+    it = 0
+    while it < max_iter:
+        g, H = J.T @ r, J.T @ J
+        dec = float(lm.decrement(jnp.asarray(g), jnp.asarray(H)))
+        delta = np.linalg.solve(H + lam * np.max(np.diag(H)) * np.eye(z.size), -g)
+        r_try = np.asarray(f(jnp.asarray(z + delta)))
+        predicted = -(g @ delta + 0.5 * delta @ H @ delta)
+        rho = (0.5 * r @ r - 0.5 * r_try @ r_try) / (predicted if predicted > 0 else math.inf)
+        ok = bool(np.isfinite(r_try @ r_try) and rho > lm.RHO_MIN)
+        if ok:
+            lam, nu, rejections = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 2.0, 0
+            z = z + delta
+            r, J = (np.asarray(x) for x in rj(jnp.asarray(z)))
+        else:
+            lam, nu, rejections = lam * nu, 2.0 * nu, rejections + 1
+        lam = min(max(lam, lm.LAMBDA_RANGE[0]), lm.LAMBDA_RANGE[1])
+        step = float(np.max(np.abs(delta)))
+        it += 1
+        hist_loss.append(np.array([0.5 * float(r[:prob.m] @ r[:prob.m])]))
+        done = solve.converged(hist_loss, hist_z, z[None], np.array([ok]), np.array([step]),
+                               np.array([rejections]), prob.m, "lm", decrement=np.array([dec]))
+        hist_z.append(z[None].copy())
+        if bool(done[0]):
+            break
+    return {"iterations": it, "converged": it < max_iter, "cost": float(hist_loss[-1][0]),
+            "loop_s": time.perf_counter() - t, "z": z}
 
 
 def main(argv=None) -> int:
@@ -87,6 +138,8 @@ def main(argv=None) -> int:
     ap.add_argument("--save-start", metavar="P.json",
                     help="only write the demo's start as a parameter file (for `robotau identify "
                          "--init`) and stop")
+    ap.add_argument("--plain-levenberg", action="store_true",
+                    help="also fit without the geodesic acceleration (a few minutes more)")
     args = ap.parse_args(argv)
     p0 = demo_start()
     if args.save_start:
@@ -126,7 +179,20 @@ def main(argv=None) -> int:
     res["identify"] = {"total_s": time.perf_counter() - t, "iterations": out["iterations"],
                        "converged": out["converged"], "cost": out["fit"]["cost"],
                        "optimizer_s": out["optimizer_wall_time_s"]}
-    res["answer_vs_minimum"] = distance_to_minimum(prob, out)
+    z_hat = np.log(np.asarray(out["starts"][out["best_start"]]["values"]) / prob.g0)
+    ref = reference_minimum(prob, z_hat)
+    res["answer_vs_minimum"] = {
+        "reference": "scipy.optimize.least_squares(method='trf', exact Jacobian, "
+                     "xtol=ftol=gtol=1e-15) from the answer",
+        "reference_evaluations": ref["nfev"], "reference_status": ref["status"],
+        "cost": float(out["fit"]["cost"]), "cost_at_minimum": ref["cost"],
+        "identifiable": [n for n, e in zip(prob.names, ref["std"]) if e < REL_STD_MAX],
+        **shifts(z_hat, ref)}
+    if args.plain_levenberg:
+        plain = plain_levenberg(prob)
+        z_plain = plain.pop("z")
+        res["plain_levenberg"] = {**plain, **shifts(z_plain, ref)}
+        res["command"] += " --plain-levenberg"
     print(json.dumps(res, indent=2))
     Path(args.json_out).write_text(json.dumps(res, indent=2) + "\n")
     return 0

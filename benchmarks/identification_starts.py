@@ -182,7 +182,7 @@ def compare_scipy(prob, z0, max_iter, max_nfev, diff_step, budget_s):
     w = 1.0 / solve.PRIOR_SIGMA
     f = jax.jit(lambda z: jnp.concatenate([prob.residual(z, forward=False), w * (z - jnp.asarray(z0))]))
     f(jnp.asarray(z0)).block_until_ready()      # both compiled before timing (ours: by the runs from random starts)
-    solve.compiled_solver(prob, "lm", 0.05, w)
+    solve.compiled_solver(prob, "lm", 0.05, w, starts=1)
     t = time.perf_counter()
     ours = solve.run(prob, z0[None, :], optimizer="lm", max_iter=max_iter, lr=0.05,
                     checkpoint=None, resume=False, progress=True, callback=None, fingerprint="scipy-cmp",

@@ -7,21 +7,24 @@ At ``z`` with residuals ``r`` and Jacobian ``J`` (forward mode: one batched JVP 
 parameter, the same pass as the residuals):
 
     g = Jᵀr,   H = JᵀJ,   A = H + λ·max(diag H)·I
-    v = −A⁻¹g                                             (velocity: the damped Gauss–Newton step)
-    a = −A⁻¹Jᵀr_vv,   r_vv ≈ (2/h)·((r(z + h·v) − r)/h − J·v)   (geodesic acceleration, h = 0.1)
-    δ = v + ½a
-    ρ = (½‖r‖² − ½‖r(z + δ)‖²) / (−gᵀv − ½vᵀHv)           (actual over predicted reduction)
+    v = −A⁻¹g                                   (velocity: the damped Gauss–Newton step)
+    ρ(δ) = (½‖r‖² − ½‖r(z + δ)‖²) / (−gᵀv − ½vᵀHv)   (actual over the model's reduction)
+
+and when the model does not hold well along ``v`` (ρ(v) < 0.75):
+
+    r_vv = 2·(r(z + v) − r − J·v)               (second derivative of r along v, from that trial)
+    a = −A⁻¹Jᵀr_vv,   δ = v + ½a                (geodesic acceleration)
 
 Plain Gauss–Newton steps follow straight lines in parameter space; when the cost's valley is
 curved (weakly determined groups that trade off non-linearly against the others, as in every
-grey-box fit of a multi-mass drive) the trust region has to shrink to the valley's width and the
-fit crawls along it. The acceleration ``a`` is the second-order correction that bends the step
-along the valley's geodesic (Transtrum & Sethna, "Improvements to the Levenberg–Marquardt
-algorithm for nonlinear least-squares minimization", 2012); ``r_vv``, the second directional
-derivative of the residuals along ``v``, costs one residual evaluation by finite difference. A
-step is taken when ρ > 1e-4, the new cost is finite and ``2‖a‖ ≤ 0.75·‖v‖`` (the quadratic
-correction is small beside the step, i.e. the step is still inside the region where the
-second-order expansion holds).
+grey-box fit of a multi-mass drive) the damping has to shrink the steps to the valley's width
+and the fit crawls along it. The acceleration is the second-order correction that bends the
+step along the valley (Transtrum & Sethna, "Improvements to the Levenberg–Marquardt algorithm
+for nonlinear least-squares minimization", 2012); its ``r_vv`` comes from the residuals of the
+velocity's own trial, so it costs one more residual evaluation, and only on the iterations
+that need it. The accelerated step is tried when ``2‖a‖ ≤ 0.75·‖v‖`` (the correction small
+beside the step) and taken when it lowers the cost more than ``v``; a step is taken when
+ρ > 1e-4 and the new cost is finite.
 
 The damping is Levenberg's (a multiple of the identity, relative to H's largest diagonal
 entry) rather than Marquardt's diag(H): in log coordinates every parameter already has the
@@ -43,7 +46,7 @@ import jax.numpy as jnp
 LAMBDA0 = 1e-3
 RHO_MIN = 1e-4
 LAMBDA_RANGE = (1e-12, 1e12)
-ACCEL_H = 0.1          # finite-difference step for r_vv, as a fraction of the velocity
+RHO_GOOD = 0.75        # a velocity step the Gauss–Newton model predicts this well is taken as it is
 ACCEL_MAX = 0.75       # largest 2‖a‖/‖v‖ of a step that is taken
 TRIES = 4              # damped steps tried per Jacobian before the iteration gives up
 
@@ -54,6 +57,7 @@ class LMState(NamedTuple):
     rejections: jax.Array     # iterations in a row in which every step tried was rejected
     step: jax.Array           # largest |δ| of the last step tried
     decrement: jax.Array      # ½gᵀH⁺g at the last Jacobian: what a full Gauss–Newton step would gain
+    evaluations: jax.Array    # residual evaluations at trial points so far (Jacobians not counted)
 
 
 def init(z) -> LMState:
@@ -61,7 +65,7 @@ def init(z) -> LMState:
     step compiles once)."""
     f = z.dtype
     return LMState(jnp.array(LAMBDA0, f), jnp.array(2.0, f), jnp.array(0, jnp.int32),
-                   jnp.array(jnp.inf, f), jnp.array(jnp.inf, f))
+                   jnp.array(jnp.inf, f), jnp.array(jnp.inf, f), jnp.array(0, jnp.int32))
 
 
 def decrement(g, H):
@@ -85,10 +89,11 @@ def residual_and_jacobian(fn, z, args):
     return r, cols
 
 
-def step(fn, z, state: LMState, args):
+def step(fn, z, state: LMState, args, tries=TRIES):
     """One iteration from ``z``: ``(z_next, state_next, accepted, r_next, r, J)``: the residuals
     at ``z_next``, and the residuals and Jacobian at ``z`` (what the statistics of a fit need at
-    its optimum, from the same compiled function)."""
+    its optimum, from the same compiled function: with ``tries = 0`` (a traced integer, so the
+    function is the same) no step is tried and only ``r`` and ``J`` are computed)."""
     r, J = residual_and_jacobian(fn, z, args)
     g = J.T @ r
     H = J.T @ J
@@ -97,39 +102,53 @@ def step(fn, z, state: LMState, args):
     scale = jnp.max(jnp.diag(H))
 
     # One residual evaluation per pass, so that the simulation is traced (and compiled) once:
-    # a pass either probes z + h·v for the acceleration (``probe``) or evaluates the trial
-    # z + δ. A step whose acceleration is too large is rejected without its trial evaluation.
+    # the first pass of a try evaluates z + v, the second (only when the Gauss–Newton model
+    # did not hold well enough, ρ_v < RHO_GOOD) z + δ with the acceleration.
     def attempt(c):
-        lam, nu, tries, probe, delta, r_next, taken = c
+        lam, nu, tries, passes, second, delta, r_v, rho_v, r_next, taken = c
         cho = jax.scipy.linalg.cho_factor(H + lam * scale * eye)
         v = jax.scipy.linalg.cho_solve(cho, -g)
-        r_x = fn(z + jnp.where(probe, ACCEL_H * v, delta), args)
-        # probe pass: the acceleration and the step δ = v + ½a
-        r_vv = (2.0 / ACCEL_H) * ((r_x - r) / ACCEL_H - J @ v)
-        a = jax.scipy.linalg.cho_solve(cho, -(J.T @ r_vv))
-        d_new = v + 0.5 * a
-        usable = (jnp.all(jnp.isfinite(d_new))
-                  & (2.0 * jnp.linalg.norm(a) <= ACCEL_MAX * jnp.linalg.norm(v)))
-        # trial pass: actual over predicted reduction of the Gauss–Newton model of v
         predicted = -(g @ v + 0.5 * v @ H @ v)
-        rho = (cost - 0.5 * r_x @ r_x) / jnp.where(predicted > 0, predicted, jnp.inf)
-        ok = jnp.isfinite(r_x @ r_x) & (rho > RHO_MIN)
-        rejected = jnp.where(probe, ~usable, ~ok)
-        taken = (~probe) & ok
+        r_x = fn(z + jnp.where(second, delta, v), args)
+        c_x = 0.5 * r_x @ r_x
+        rho_x = (cost - c_x) / jnp.where(predicted > 0, predicted, jnp.inf)
+        ok_x = jnp.isfinite(c_x) & (rho_x > RHO_MIN)
+        # first pass: the velocity's trial, and from it the acceleration
+        r_vv = 2.0 * (r_x - r - J @ v)
+        a = jax.scipy.linalg.cho_solve(cho, -(J.T @ r_vv))
+        d_acc = v + 0.5 * a
+        usable = (jnp.all(jnp.isfinite(d_acc))
+                  & (2.0 * jnp.linalg.norm(a) <= ACCEL_MAX * jnp.linalg.norm(v)))
+        good = ok_x & (rho_x >= RHO_GOOD)
+        go_on = (~second) & ~good & usable
+        # second pass: the accelerated step, or the velocity if that was better
+        c_v = 0.5 * r_v @ r_v
+        ok_v = jnp.isfinite(c_v) & (rho_v > RHO_MIN)
+        use_acc = second & ok_x & (~ok_v | (c_x < c_v))
+        use_v = jnp.where(second, ~use_acc & ok_v, ~go_on & ok_x)
+        taken = use_acc | use_v
+        rho = jnp.where(use_acc, rho_x, jnp.where(second, rho_v, rho_x))
+        rejected = ~taken & ~go_on
         lam_next = jnp.where(taken, lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3),
                              jnp.where(rejected, lam * nu, lam))
-        return (jnp.clip(lam_next, *LAMBDA_RANGE), jnp.where(taken, 2.0, jnp.where(rejected, 2.0 * nu, nu)),
-                tries + (rejected | taken).astype(tries.dtype), probe & ~usable | ~probe,
-                jnp.where(probe, jnp.where(usable, d_new, jnp.inf), delta),
-                jnp.where(taken, r_x, r_next), taken)
+        nu_next = jnp.where(taken, 2.0, jnp.where(rejected, 2.0 * nu, nu))
+        delta_next = jnp.where(use_acc, delta, jnp.where(go_on, d_acc, v))
+        r_taken = jnp.where(use_acc | ~second, r_x, r_v)
+        return (jnp.clip(lam_next, *LAMBDA_RANGE), nu_next,
+                tries + (~go_on).astype(tries.dtype), passes + 1, go_on,
+                delta_next, jnp.where(second, r_v, r_x), jnp.where(second, rho_v, rho_x),
+                jnp.where(taken, r_taken, r_next), taken)
 
-    carry = (state.lam, state.nu, jnp.array(0, jnp.int32), jnp.array(True), jnp.zeros_like(z), r,
-             jnp.array(False))
-    lam, nu, _, _, delta, r_next, ok = jax.lax.while_loop(
-        lambda c: (~c[-1]) & (c[2] < TRIES), attempt, carry)
+    f = z.dtype
+    carry = (state.lam, state.nu, jnp.array(0, jnp.int32), jnp.array(0, jnp.int32),
+             jnp.array(False), jnp.zeros_like(z),
+             r, jnp.array(0.0, f), r, jnp.array(False))
+    lam, nu, _, passes, _, delta, _, _, r_next, ok = jax.lax.while_loop(
+        lambda c: (~c[-1]) & (c[2] < tries), attempt, carry)
     new = LMState(lam=lam, nu=nu,
                   rejections=jnp.where(ok, 0, state.rejections + 1).astype(jnp.int32),
-                  step=jnp.max(jnp.abs(delta)), decrement=decrement(g, H))
+                  step=jnp.max(jnp.abs(jnp.where(jnp.isfinite(delta), delta, jnp.inf))),
+                  decrement=decrement(g, H), evaluations=state.evaluations + passes)
     return jnp.where(ok, z + delta, z), new, ok, r_next, r, J
 
 

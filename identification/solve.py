@@ -53,13 +53,15 @@ def _restore(fresh, leaves: list[np.ndarray]):
 
 
 def compiled_solver(problem, optimizer: str, lr: float,
-                      w_prior: float, with_args: bool = False):
+                      w_prior: float, with_args: bool = False, starts: int = 2):
     """Vmapped, jitted ``init(Z, (C, scale))`` and ``step(Z, state, (C, scale))``, cached on the
     problem so that successive runs on the same recording compile once (call it ahead of a
     timed run to leave compilation out). ``with_args``: the functions take ``(C, scale, A)``
     and pass ``args=A`` (per start) to ``problem.residual`` (see :func:`run`'s
-    ``residual_args``)."""
-    key = (optimizer, lr, w_prior) + (("args",) if with_args else ())
+    ``residual_args``). ``starts=1``: the same functions on one start, compiled without the
+    batch dimension (a vmapped simulation takes a quarter longer to compile)."""
+    single = starts == 1
+    key = (optimizer, lr, w_prior) + (("args",) if with_args else ()) + (("single",) if single else ())
     if key in problem._compiled:
         return problem._compiled[key]
 
@@ -76,8 +78,8 @@ def compiled_solver(problem, optimizer: str, lr: float,
         def init1(z, args):
             return lm.init(z)
 
-        def step1(z, s, args):
-            z2, s2, accepted, r2, r, J = lm.step(fn, z, s, args)
+        def step1(z, s, args, tries):
+            z2, s2, accepted, r2, r, J = lm.step(fn, z, s, args, tries)
             return (z2, s2, accepted, 0.5 * jnp.sum(r2[:problem.m] ** 2), s2.step, s2.rejections,
                     s2.decrement, (r[:problem.m], J[:problem.m]))
     elif optimizer == "optax":
@@ -93,14 +95,25 @@ def compiled_solver(problem, optimizer: str, lr: float,
         def init1(z, args):
             return opt.init(z)
 
-        def step1(z, ost, args):
+        def step1(z, ost, args, tries):
             val, g = jax.value_and_grad(obj)(z, args)
             upd, ost = opt.update(g, ost, z)
             return (optax.apply_updates(z, upd), ost, jnp.asarray(True), val,
                     jnp.asarray(jnp.inf), jnp.asarray(0), jnp.asarray(jnp.inf), None)
     else:
         raise ValueError(f"unknown optimizer {optimizer!r}; use 'lm' or 'optax'")
-    out = (eqx.filter_jit(eqx.filter_vmap(init1)), eqx.filter_jit(eqx.filter_vmap(step1)))
+    # in_axes None: shared by all starts (the step's last argument, the most damped steps to try)
+    if single:
+        def batched(f, in_axes):
+            def one(*a):
+                a = tuple(x if ax is None else jax.tree_util.tree_map(lambda y: y[0], x)
+                          for x, ax in zip(a, in_axes))
+                return jax.tree_util.tree_map(lambda y: y[None], f(*a))
+            return eqx.filter_jit(one)
+    else:
+        def batched(f, in_axes):
+            return eqx.filter_jit(eqx.filter_vmap(f, in_axes=in_axes))
+    out = (batched(init1, (0, 0)), batched(step1, (0, 0, 0, None)))
     problem._compiled[key] = out
     return out
 
@@ -174,12 +187,13 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
         r0 = [np.asarray(problem.primal_residual(z, args=residual_args) if with_args
                          else problem.primal_residual(z)) for z in Z0]
         scale = jnp.asarray([1.0 / max(float(np.linalg.norm(r)), 1e-300) for r in r0])
-    init_v, step_v = compiled_solver(problem, optimizer, lr, w_prior, with_args)
+    init_v, step_v = compiled_solver(problem, optimizer, lr, w_prior, with_args, starts=n)
     args = (C, scale)
     if with_args:
         args += (jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)),
                                         residual_args),)
     ftol = FTOL if ftol is None else ftol
+    tries = jnp.asarray(lm.TRIES, jnp.int32)
     xtol = XTOL if xtol is None else xtol
     dtol = DTOL if dtol is None else dtol
 
@@ -226,7 +240,7 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
     it = it0
     try:
         while it < max_iter and not np.all(done_at >= 0):
-            Zn, state, done, loss, proposal, rejections, dec, at_z = step_v(Z, state, args)
+            Zn, state, done, loss, proposal, rejections, dec, at_z = step_v(Z, state, args, tries)
             if not hist_loss:                       # the starting cost, from the first step
                 hist_loss.append(0.5 * np.sum(np.asarray(at_z[0]) ** 2, axis=1))
             Z = Zn
@@ -253,12 +267,15 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
     finally:
         bar.close()
     final = None
+    evaluations = None
     if optimizer == "lm":                           # residuals and Jacobian at the result
-        at_z = step_v(Z, state, args)[-1]
-        final = {"r": np.asarray(at_z[0]), "J": np.asarray(at_z[1])}
+        out = step_v(Z, state, args, jnp.asarray(0, jnp.int32))   # no step tried: r and J only
+        final = {"r": np.asarray(out[-1][0]), "J": np.asarray(out[-1][1])}
+        evaluations = np.asarray(out[1].evaluations)
     if not hist_loss:
         hist_loss.append(0.5 * np.sum(final["r"] ** 2, axis=1))
     return {"Z": np.asarray(Z), "loss": hist_loss[-1], "hist_loss": np.asarray(hist_loss),
             "final": final, "scale": np.asarray(scale),
             "hist_z": np.asarray(hist_z), "done_at": done_at, "iterations": it,
-            "elapsed": elapsed0 + time.perf_counter() - t0, "resumed": resumed, "resumed_at": it0}
+            "elapsed": elapsed0 + time.perf_counter() - t0, "resumed": resumed, "resumed_at": it0,
+            "residual_evaluations": evaluations}

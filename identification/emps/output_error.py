@@ -148,10 +148,9 @@ def fit(prob: OutputError, z0, max_iter: int = 40, *, ftol: float = FIT_FTOL, ta
     Returns ``(z, r, J, info)``: the solution, the weighted residuals and their Jacobian there
     (as the loop evaluated them at its result), and ``iterations`` (the loop's iterations,
     rejected steps included), ``cost`` (½‖r‖² at ``z``), ``converged`` (by the loop's stop
-    rule), ``n_jev`` and ``n_fev``. The counts follow the loop's structure rather than a
-    counter on the residual: every iteration, and the evaluation at the result, computes
-    the residuals with their Jacobian once (``n_jev``) and the residuals at a trial point
-    once (``n_fev``).
+    rule), ``n_jev`` (evaluations of the residuals with their Jacobian: one per iteration and
+    one at the result) and ``n_fev`` (of the residuals alone, at trial points, as the loop
+    counts them).
     """
     from identification import solve
 
@@ -174,7 +173,7 @@ def fit(prob: OutputError, z0, max_iter: int = 40, *, ftol: float = FIT_FTOL, ta
     n = it + (run.get("final") is not None)
     return z, np.asarray(r), np.asarray(J), {
         "iterations": it, "cost": 0.5 * float(r @ r), "converged": bool(run["done_at"][0] >= 0),
-        "n_fev": n, "n_jev": n}
+        "n_fev": int(run["residual_evaluations"][0]), "n_jev": n}
 
 
 def gauss_newton_cov(J, r):
