@@ -249,14 +249,16 @@ stiffnesses).
 every sample, each over its noise σ (quantization step/√12, the ADC noise). **Parameters**:
 the 24 base parameters of the 33 unknowns (per drive Jm+Jp1, Jp2+Jp3, Jp4, cm+c1, c2, c3, KT1,
 KT2; a sum keeps the split of the initial guess), as z = log(value/initial). **Solver**:
-Levenberg–Marquardt (`identification/lm.py`) on the forward-mode Jacobian of the
+Levenberg–Marquardt with geodesic acceleration (`identification/lm.py`: each step bent along
+the cost's curved valley by the second directional derivative of the residuals, from one
+extra residual evaluation) on the forward-mode Jacobian of the
 sample-aligned fixed-step replay (RK4, `identification.replay.closed_loop_fixed`), a
 weak log-normal prior (σ = 1 in log, a factor e) centred on the initial guess so directions
 the data do not determine stay put instead of wandering into stiff corners; optax Adam
 (reverse mode) with `--optimizer optax`. Multi-start: `--starts` guesses perturbed by
 `--spread`, vmapped, the lowest cost wins. Converged when the Gauss–Newton decrement
 ½gᵀH⁻¹g at the last Jacobian is below 0.005·σ̂² (the minimum of the local quadratic model
-within 0.1σ, jointly), or when the cost fell by less than 0.5·σ̂² over 6 iterations with the
+within 0.1σ, jointly), or when the cost fell by less than 0.05·σ̂² over 6 iterations with the
 last LM step accepted, or when no log-parameter moved by more than 1e-6 over 6 iterations
 (noiseless data, where σ̂² itself keeps shrinking); the default cap is 150 iterations. **Uncertainty**: Gauss–Newton covariance of the data
 residuals at the optimum, σ̂²(JᵀJ)⁺ with σ̂² = ‖r‖²/(m − P). **Identifiable**: relative σ
