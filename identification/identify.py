@@ -49,6 +49,7 @@ from .progress import log
 from .recording import OUTPUTS, Recording, load_recording, noise_sigmas
 from .replay import SIM_ATOL, SIM_RTOL, closed_loop, closed_loop_fixed, loop_setup, substeps
 from .statistics import covariance, highpass, identifiability, relative_errors
+from .window_starts import window_start
 
 
 class Problem:
@@ -138,13 +139,17 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
              spread: float = 1.5, seed: int = 0, optimizer: str = "lm", max_iter: int = solve.DEFAULT_MAX_ITER,
              sim_rtol: float | None = None, sim_atol: float | None = None,
              lr: float = 0.05, progress: bool = True, checkpoint: str | os.PathLike | None = None,
-             callback: Callable | None = None, highpass_hz: float | None = None) -> dict:
+             callback: Callable | None = None, highpass_hz: float | None = None,
+             window_s: float | None = None) -> dict:
     """Identify ``estimate`` from the recording; write RESULT.json atomically; return it.
 
     The closed loop is replayed by fixed RK4 steps per sample (:func:`~identification.replay.closed_loop_fixed`);
     ``sim_rtol``/``sim_atol`` given replay it by diffrax's adaptive solver at those tolerances
     instead (slower; the integrator of record). Levenberg–Marquardt stops by
-    :func:`identification.solve.converged`.
+    :func:`identification.solve.converged`. ``window_s``: the ``n_starts`` starts are first
+    fitted to the recording's first ``window_s`` seconds and combined per drive
+    (:mod:`identification.window_starts`); the whole recording is then fitted from that one
+    start.
     """
     t_start = time.perf_counter()
     rec = load_recording(rec_path)
@@ -161,10 +166,22 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     inputs = (rec.path, rec.sidecar) + ((init,) if isinstance(init, (str, os.PathLike)) else ())
     check_outputs([out, plot, ck], inputs)
     Z0 = start_points(prob.P, n_starts, spread, seed)
-    fp = prob.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist()))
+    window = None
+    if window_s is not None:
+        if n_starts < 2 or optimizer != "lm":
+            raise ValueError("identify: a window start needs at least two starts (--starts) and "
+                             "the lm optimizer")
+        z, window = window_start(
+            lambda r: Problem(r, p0, groups, model=model, rtol=sim_rtol, atol=sim_atol,
+                              highpass_hz=highpass_hz),
+            rec, Z0, window_s, max_iter=max_iter, progress=progress)
+        log(f"window start: {window['samples']} samples; per drive from starts {window['chosen']}")
+        Z0 = z[None]
+    fp = prob.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist(), window_s))
     run = solve.run(prob, Z0, optimizer=optimizer, max_iter=max_iter, lr=lr,
                checkpoint=ck, resume=resume, progress=progress, callback=callback, fingerprint=fp)
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start)
+    result["window_start"] = window
     if not result["fit"]["simulation_ok"]:
         raise RuntimeError(
             f"{rec.path}: the closed-loop simulation fails at the best estimate (non-finite state or "

@@ -68,6 +68,11 @@ def register(subparsers, parent):
                    help="fit the residuals high-passed above HZ (a centred moving average of 1/HZ s "
                         "subtracted from simulated and measured signals alike): for a quantized "
                         "sampled-data loop, whose slow wander of a count or two no replay follows")
+    p.add_argument("--window", type=O.positive, default=None, metavar="S",
+                   help="fit every start to the first S seconds first, take each drive's groups "
+                        "from the start that explains that drive's signals best, then fit the "
+                        "whole recording from that combination (for fast recordings, whose "
+                        "belt modes make the fit multimodal; e.g. --starts 8 --spread 2 --window 0.5)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_identify)
 
@@ -128,10 +133,13 @@ def cmd_identify(args):
     from identification.identify import identify
 
     cap = {} if args.max_iter is None else {"max_iter": args.max_iter}
+    if args.window is not None and (args.starts < 2 or args.optimizer != "lm"):
+        raise CLIError("--window needs at least two starts (--starts N, N >= 2) to choose from "
+                       "and --optimizer lm")
     res = identify(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
                    model=args.model, out=args.out, plot=args.plot, resume=args.resume,
                    n_starts=args.starts, spread=args.spread, seed=args.seed, optimizer=args.optimizer,
-                   lr=args.lr, highpass_hz=args.highpass, **cap,
+                   lr=args.lr, highpass_hz=args.highpass, window_s=args.window, **cap,
                    progress=not (args.no_progress or getattr(args, "json", False)))
     lines = [f"wrote {args.out}: converged={res['converged']} after {res['iterations']} iterations, "
              f"{res['wall_time_s']:.0f} s; cost {res['fit']['cost']:.1f}, sigma_hat {res['fit']['sigma_hat']:.3f}"]
@@ -144,6 +152,11 @@ def cmd_identify(args):
         f"{s['start']}: " + ("failed" if s["final_cost"] is None else f"{s['final_cost']:.6g}")
         + ("" if s["converged"] else " (not converged)")
         + (" best" if s["start"] == res["best_start"] else "") for s in res["starts"]))
+    if res.get("window_start"):
+        w = res["window_start"]
+        lines.append(f"window start: {w['samples']} samples, start costs "
+                     + ", ".join(f"{c:.6g}" for c in w["costs"])
+                     + "; groups per drive from starts " + ", ".join(f"{d} {k}" for d, k in w["chosen"].items()))
     lines += [f"warning: {w}" for w in res["warnings"]]
     summary = {k: res[k] for k in ("converged", "iterations", "wall_time_s", "identifiable", "warnings")}
     summary["starts"] = [{k: s[k] for k in ("start", "final_cost", "converged", "iterations")} for s in res["starts"]]

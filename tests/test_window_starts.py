@@ -1,0 +1,68 @@
+"""The window multi-start: per-drive combination of starts, the window itself, and its errors."""
+
+from pathlib import Path
+
+import numpy as np
+
+from identification.parametrization import BASE_GROUPS_UNKNOWN
+from identification.recording import OUTPUTS, load_recording
+from identification.window_starts import DRIVE_SIGNALS, combine, drive_of, head
+
+ROOT = Path(__file__).resolve().parents[1]
+REC = ROOT / "data" / "robotau_synthetic_01.csv"
+
+
+def test_drive_of_follows_the_joint_suffix():
+    assert drive_of(("Jmb", "Jp1b")) == "b"
+    assert drive_of(("KT2v",)) == "v"
+    assert drive_of(("c3h",)) == "h"
+    assert drive_of(("m2",)) is None
+    assert drive_of(("Izz1",)) is None
+    assert drive_of(("Jmb", "Jmh")) is None        # members of two drives: no single drive
+
+
+def test_each_drive_takes_the_start_that_fits_its_own_signals():
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN] + [("m2",)]
+    P, K, n, S = len(groups), 3, 50, len(OUTPUTS)
+    Z = np.arange(K, dtype=float)[:, None] * np.ones((K, P))      # start k: every z = k
+    r = np.ones((K, n, S))
+    best = {"b": 2, "h": 0, "v": 1}
+    for d, k in best.items():
+        for c in DRIVE_SIGNALS[d]:
+            r[k, :, OUTPUTS.index(c)] = 0.1                      # start k explains drive d best
+    costs = np.array([10.0, 5.0, 20.0])                          # overall best: start 1
+    z, chosen = combine(groups, list(OUTPUTS), Z, r.reshape(K, -1), costs)
+    assert chosen == {"other": 1, **best}
+    for i, g in enumerate(groups):
+        d = drive_of(g)
+        assert z[i] == (best[d] if d else 1), (g, z[i])
+
+
+def test_a_drive_without_its_signals_keeps_the_overall_best_start():
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
+    signals = ["theta_mh", "r", "u_h"]                           # only the radial drive measured
+    K, P = 2, len(groups)
+    Z = np.array([np.zeros(P), np.ones(P)])
+    r = np.ones((K, 10, len(signals)))
+    r[1] *= 0.5
+    z, chosen = combine(groups, signals, Z, r.reshape(K, -1), np.array([1.0, 3.0]))
+    assert chosen == {"other": 0, "h": 1}
+    for i, g in enumerate(groups):
+        assert z[i] == (1.0 if drive_of(g) == "h" else 0.0)
+
+
+def test_head_keeps_the_first_seconds_and_a_consistent_sidecar():
+    rec = load_recording(REC)
+    w = head(rec, 0.5)
+    assert w.n == int(round(0.5 * rec.sample_rate)) + 1
+    assert w.meta["n_samples"] == w.n
+    for c, v in rec.columns.items():
+        np.testing.assert_array_equal(w.columns[c], v[:w.n])
+    assert head(rec, 1e6).n == rec.n and head(rec, 0.0).n == 2
+
+
+def test_window_needs_several_starts(run_cli, tmp_path):
+    rc, obj = run_cli("identify", str(REC), "--estimate", "unknown", "--starts", "1", "--window", "0.5",
+                      "--out", str(tmp_path / "R.json"))
+    assert rc != 0 and "window" in obj["error"] and "--starts" in obj["error"], obj
+    assert not (tmp_path / "R.json").exists()
