@@ -12,7 +12,13 @@ starts that go wrong on different drives can be combined:
 2. for each drive, the start whose window fit explains that drive's own signals best (the sum
    of squares of its motor encoder, link position and voltage residuals) gives that drive's
    groups; groups of no drive (e.g. ``m2``) come from the start with the lowest total cost;
-3. the whole recording is then fitted from that combination, as one start.
+3. the inertia of each drive's motor side and intermediate shaft is redistributed in the
+   combination (motor share :data:`SHARES` of their sum, first belt × :data:`KT1_FACTORS`) and
+   these candidates are fitted to the window too: a two-mass chain has a mirror minimum (the
+   shaft's inertia moved to the motor and the first belt softened to keep the resonance) that
+   every start near it falls into, and which the redistributed starts leave;
+4. each drive's groups are chosen again among all window fits, and the whole recording is
+   fitted from that combination, as one start.
 """
 
 from __future__ import annotations
@@ -23,6 +29,8 @@ import numpy as np
 
 from . import solve
 
+SHARES = (0.35, 0.5, 0.65)     # motor side's share of motor + intermediate-shaft inertia
+KT1_FACTORS = (0.5, 2.0)       # first belt's stiffness, relative to the combination's
 DRIVE_SIGNALS = {"b": ("theta_mb", "theta", "u_b"),
                  "h": ("theta_mh", "r", "u_h"),
                  "v": ("theta_mv", "z", "u_v")}
@@ -64,20 +72,53 @@ def combine(names_groups, signals, Z: np.ndarray, r: np.ndarray, costs: np.ndarr
     return z, chosen
 
 
+def redistributions(names, g0: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Starts from ``z`` with one drive's motor-side and intermediate-shaft inertia
+    redistributed (their sum kept, the motor's share each of :data:`SHARES`) and its first
+    belt's stiffness × each of :data:`KT1_FACTORS`; none for a drive whose groups are not
+    estimated as ``Jm+Jp1``, ``Jp2+Jp3``, ``KT1``."""
+    out = []
+    for d in DRIVE_SIGNALS:
+        keys = (f"Jm{d}+Jp1{d}", f"Jp2{d}+Jp3{d}", f"KT1{d}")
+        if not all(k in names for k in keys):
+            continue
+        i1, i2, ik = (names.index(k) for k in keys)
+        total = g0[i1] * np.exp(z[i1]) + g0[i2] * np.exp(z[i2])
+        for share in SHARES:
+            for kf in KT1_FACTORS:
+                c = np.array(z, float)
+                c[i1] = np.log(share * total / g0[i1])
+                c[i2] = np.log((1.0 - share) * total / g0[i2])
+                c[ik] = z[ik] + np.log(kf)
+                out.append(c)
+    return np.array(out).reshape(-1, len(z))
+
+
 def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: int,
                  progress: bool) -> tuple[np.ndarray, dict]:
     """Fit the starts ``Z0`` to ``rec``'s first ``window_s`` seconds (``problem_at(rec)`` builds
-    the problem, each start's prior centred on itself) and combine them per drive:
-    ``(z, report)``."""
+    the problem, each start's prior centred on itself), combine them per drive, fit the
+    redistributed combinations too and combine all: ``(z, report)``."""
     win = problem_at(head(rec, window_s))
-    run = solve.run(win, Z0, optimizer="lm", max_iter=max_iter, lr=0.0, checkpoint=None,
-                    resume=False, progress=progress, callback=None, fingerprint="",
-                    prior_center=Z0)
-    r = run["final"]["r"][:, :win.m] / run["scale"][:, None]
-    costs = 0.5 * np.sum(r ** 2, axis=1)
-    z, chosen = combine(win.groups, list(win.signals), run["Z"], r, costs)
+
+    def fit(Z):
+        run = solve.run(win, Z, optimizer="lm", max_iter=max_iter, lr=0.0, checkpoint=None,
+                        resume=False, progress=progress, callback=None, fingerprint="",
+                        prior_center=Z)
+        r = run["final"]["r"][:, :win.m] / run["scale"][:, None]
+        return run["Z"], r, 0.5 * np.sum(r ** 2, axis=1)
+
+    Z, r, costs = fit(Z0)
+    z, _ = combine(win.groups, list(win.signals), Z, r, costs)
+    C = redistributions(win.names, np.asarray(win.g0), z)
+    if len(C):
+        Zc, rc, cc = fit(C)
+        Z, r, costs = np.concatenate([Z, Zc]), np.concatenate([r, rc]), np.concatenate([costs, cc])
+    z, chosen = combine(win.groups, list(win.signals), Z, r, costs)
     return z, {"seconds": float(win.rec.duration), "samples": int(win.rec.n),
+               "starts": int(Z0.shape[0]), "redistributed": int(len(C)),
                "costs": [float(c) for c in costs], "chosen": chosen}
 
 
-__all__ = ["DRIVE_SIGNALS", "combine", "drive_of", "head", "window_start"]
+__all__ = ["DRIVE_SIGNALS", "KT1_FACTORS", "SHARES", "combine", "drive_of", "head",
+           "redistributions", "window_start"]

@@ -66,3 +66,30 @@ def test_window_needs_several_starts(run_cli, tmp_path):
                       "--out", str(tmp_path / "R.json"))
     assert rc != 0 and "window" in obj["error"] and "--starts" in obj["error"], obj
     assert not (tmp_path / "R.json").exists()
+
+
+def test_redistributed_starts_keep_each_chains_inertia_and_move_its_split():
+    from identification.parametrization import group_name
+    from identification.window_starts import KT1_FACTORS, SHARES, redistributions
+
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
+    names = [group_name(g) for g in groups]
+    rng = np.random.default_rng(3)
+    g0 = np.exp(rng.normal(size=len(names)))
+    z = rng.normal(scale=0.3, size=len(names))
+    C = redistributions(names, g0, z)
+    assert C.shape == (3 * len(SHARES) * len(KT1_FACTORS), len(names))
+    k = 0
+    for d in "bhv":
+        i1, i2, ik = (names.index(n) for n in (f"Jm{d}+Jp1{d}", f"Jp2{d}+Jp3{d}", f"KT1{d}"))
+        total = g0[i1] * np.exp(z[i1]) + g0[i2] * np.exp(z[i2])
+        for share in SHARES:
+            for kf in KT1_FACTORS:
+                c = C[k]
+                j1, j2 = g0[i1] * np.exp(c[i1]), g0[i2] * np.exp(c[i2])
+                assert np.isclose(j1 + j2, total) and np.isclose(j1 / total, share)
+                assert np.isclose(c[ik] - z[ik], np.log(kf))
+                others = [i for i in range(len(names)) if i not in (i1, i2, ik)]
+                np.testing.assert_array_equal(c[others], z[others])
+                k += 1
+    assert redistributions(["KT2v", "c3v"], np.ones(2), np.zeros(2)).shape == (0, 2)

@@ -70,9 +70,10 @@ def register(subparsers, parent):
                         "sampled-data loop, whose slow wander of a count or two no replay follows")
     p.add_argument("--window", type=O.positive, default=None, metavar="S",
                    help="fit every start to the first S seconds first, take each drive's groups "
-                        "from the start that explains that drive's signals best, then fit the "
-                        "whole recording from that combination (for fast recordings, whose "
-                        "belt modes make the fit multimodal; e.g. --starts 8 --spread 2 --window 0.5)")
+                        "from the start that explains that drive's signals best (also trying each "
+                        "drive's motor and shaft inertia redistributed), then fit the whole "
+                        "recording from that combination (for fast recordings, whose belt modes "
+                        "make the fit multimodal; e.g. --starts 8 --spread 2 --window 0.5)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_identify)
 
