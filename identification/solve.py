@@ -27,7 +27,7 @@ from .io import DataError, load_checkpoint, save_checkpoint
 from .progress import log, progress_bar
 
 BIG_RESIDUAL = float("inf")  # residual of a failed solve: LM rejects the step
-DEFAULT_MAX_ITER = 150       # starts off by ×3 converge in 20–67 iterations (docs/identification.md)
+DEFAULT_MAX_ITER = 150       # starts off by ×3 converge in 26–52 iterations (docs/identification.md)
 PRIOR_SIGMA = 1.0            # weak log-normal prior on every group, centred at its initial guess
 STALL_ITERS = 6              # convergence: cost change over this many iterations ...
 FTOL = 0.05                  # ... below FTOL·σ̂²
@@ -59,7 +59,7 @@ def compiled_solver(problem, optimizer: str, lr: float,
     timed run to leave compilation out). ``with_args``: the functions take ``(C, scale, A)``
     and pass ``args=A`` (per start) to ``problem.residual`` (see :func:`run`'s
     ``residual_args``). ``starts=1``: the same functions on one start, compiled without the
-    batch dimension (a vmapped simulation takes a quarter longer to compile)."""
+    batch dimension (a vmapped simulation takes longer to compile)."""
     single = starts == 1
     key = (optimizer, lr, w_prior) + (("args",) if with_args else ()) + (("single",) if single else ())
     if key in problem._compiled:
@@ -160,7 +160,7 @@ def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, opti
 def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, checkpoint: Path | None, resume: bool, progress: bool,
          callback: Callable | None, fingerprint: str, prior_center: np.ndarray | None = None,
          prior_sigma: float | None = None, residual_args=None, ftol: float | None = None,
-         xtol: float | None = None, dtol: float | None = None) -> dict:
+         xtol: float | None = None) -> dict:
     """Run every start in lockstep (vmapped) until each has converged or ``max_iter``; the
     prior on start i is centred at ``prior_center[i]``. With ``checkpoint``, the complete solver
     state of every start is saved after every iteration; ``resume`` continues from it exactly
@@ -169,8 +169,8 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
     ``residual_args``: a pytree of arrays the residuals depend on without being parameters
     (e.g. per-channel weights), passed as ``args=`` to ``problem.residual`` and
     ``problem.primal_residual``; traced, so that a new value does not recompile.
-    ``ftol``, ``xtol``, ``dtol``: the stop rule's tolerances (:func:`converged`; default
-    :data:`FTOL`, :data:`XTOL`, :data:`DTOL`)."""
+    ``ftol``, ``xtol``: the stop rule's tolerances (:func:`converged`; default :data:`FTOL`,
+    :data:`XTOL`)."""
     n, P = Z0.shape
     prior_sigma = PRIOR_SIGMA if prior_sigma is None else prior_sigma
     C = jnp.zeros((n, P)) if prior_center is None else jnp.asarray(prior_center)
@@ -195,7 +195,6 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
     ftol = FTOL if ftol is None else ftol
     tries = jnp.asarray(lm.TRIES, jnp.int32)
     xtol = XTOL if xtol is None else xtol
-    dtol = DTOL if dtol is None else dtol
 
     Z = jnp.asarray(Z0)
     it0 = 0
@@ -248,7 +247,7 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
             accepted = np.asarray(done)
             hist_loss.append(np.asarray(loss) / np.asarray(scale) ** 2)
             done = converged(hist_loss, hist_z, np.asarray(Z), accepted, np.asarray(proposal),
-                             np.asarray(rejections), problem.m, optimizer, ftol=ftol, xtol=xtol, dtol=dtol,
+                             np.asarray(rejections), problem.m, optimizer, ftol=ftol, xtol=xtol,
                              decrement=np.asarray(dec) if optimizer == "lm" else None)
             done_at = np.where((done_at < 0) & done, it, done_at)
             hist_z.append(np.asarray(Z))
