@@ -134,9 +134,6 @@ def cmd_identify(args):
     from identification.identify import identify
 
     cap = {} if args.max_iter is None else {"max_iter": args.max_iter}
-    if args.window is not None and (args.starts < 2 or args.optimizer != "lm"):
-        raise CLIError("--window needs at least two starts (--starts N, N >= 2) to choose from "
-                       "and --optimizer lm")
     res = identify(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
                    model=args.model, out=args.out, plot=args.plot, resume=args.resume,
                    n_starts=args.starts, spread=args.spread, seed=args.seed, optimizer=args.optimizer,
