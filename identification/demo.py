@@ -57,17 +57,14 @@ def identify_shipped(out_dir, *, quick: bool = True) -> dict:
             "wall_time_s": res["wall_time_s"]}
 
 
-HIGHPASS_HZ = 20.0
-
-
 def design_record_identify(out_dir, design_at=None, *, duration: float = 6.0, rate: float = 1000.0,
                            seed: int = 11) -> dict:
     """An identification experiment designed, recorded and identified: ``robotau design`` at
     ``design_at`` (a parameter file, e.g. the result of :func:`identify_shipped`; default the
     shipped truth), ``robotau record --excitation`` of the shipped truth with a sampled-data
     PID at the sample rate (noise seed ``seed``), ``robotau identify --starts 8 --spread 2
-    --window 0.5 --highpass 20`` of that recording from the design point (the design also
-    ``--highpass 20``). Writes ``experiment.csv/.json/.png``, ``experiment_recording.csv/.json``,
+    --window 0.5`` of that recording from the design point (the drive's controller replayed on
+    the recorded encoders). Writes ``experiment.csv/.json/.png``, ``experiment_recording.csv/.json``,
     ``experiment_result.json`` and ``experiment_identify.png``; returns the predicted and the
     achieved relative σ per group."""
     from .experiment import TARGET_REL_STD, save_experiment
@@ -79,10 +76,8 @@ def design_record_identify(out_dir, design_at=None, *, duration: float = 6.0, ra
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     p_design = load_params(design_at if design_at is not None else SHIPPED_TRUTH)
-    # a quantized sampled-data loop wanders slowly by a count or two, which no replay follows:
-    # designed for, and identified from, the residuals above 20 Hz
     opts = DesignOptions(duration=duration, sample_rate=rate, controller_period=1.0 / rate,
-                         periods=3, iterations=15, highpass_hz=HIGHPASS_HZ)
+                         periods=3, iterations=15)
     d = design(p_design, opts)
     plot_experiment(out_dir / "experiment.png", d)
     save_experiment(out_dir / "experiment.csv", d)
@@ -96,7 +91,7 @@ def design_record_identify(out_dir, design_at=None, *, duration: float = 6.0, ra
     # belt modes to trap a single start: starts fitted to the first half second, kept per drive
     res = identify(rec, estimate="unknown", init=p_design, out=out_dir / "experiment_result.json",
                    plot=out_dir / "experiment_identify.png", n_starts=8, spread=2.0, window_s=0.5,
-                   highpass_hz=HIGHPASS_HZ, progress=True)
+                   progress=True)
     got = {n: g["rel_std_pct"] for n, g in res["groups"].items()}
     ratio = {}
     for name in res["identifiable"]:

@@ -47,7 +47,8 @@ from .parametrization import (group_initial_values, group_name, parse_estimate, 
 from .plots import plot_identification, plot_signals
 from .progress import log
 from .recording import OUTPUTS, Recording, load_recording, noise_sigmas
-from .replay import SIM_ATOL, SIM_RTOL, closed_loop, closed_loop_fixed, loop_setup, substeps
+from .replay import (SIM_ATOL, SIM_RTOL, closed_loop, closed_loop_fixed, loop_setup,
+                     reads_recorded_encoders, substeps)
 from .statistics import covariance, highpass, identifiability, relative_errors
 from .window_starts import window_start
 
@@ -57,7 +58,8 @@ class Problem:
 
     def __init__(self, rec: Recording, p0: Params, groups: Sequence[Sequence[str]], *,
                  model: str = "lagrange", rtol: float | None = None, atol: float | None = None,
-                 max_steps: int = 100_000, n_sub: int | None = None, highpass_hz: float | None = None):
+                 max_steps: int = 100_000, n_sub: int | None = None, highpass_hz: float | None = None,
+                 measured_feedback: bool | None = None):
         self.rec = rec
         self.p0 = p0
         self.groups = [tuple(g) for g in groups]
@@ -71,11 +73,14 @@ class Problem:
         self.rtol = SIM_RTOL if rtol is None else rtol
         self.atol = SIM_ATOL if atol is None else atol
         self.max_steps = max_steps
-        self.setup = loop_setup(rec, p0)
+        # None: the recorded encoders drive the replay's controller wherever they can
+        self.measured_feedback = (reads_recorded_encoders(rec) if measured_feedback is None
+                                  else measured_feedback)
+        self.setup = loop_setup(rec, p0, measured_feedback=self.measured_feedback)
         self.n_sub = None if self.adaptive else (n_sub or substeps(self.model, p0, self.setup))
         self.signals = tuple(c for c in OUTPUTS if c in rec.columns)
         self.idx = np.array([OUTPUTS.index(c) for c in self.signals])
-        self.sigma = noise_sigmas(rec.meta, self.signals)
+        self.sigma = noise_sigmas(rec.meta, self.signals, measured_feedback=self.measured_feedback)
         self.meas = np.column_stack([rec.columns[c] for c in self.signals])
         self.g0 = group_initial_values(p0, self.groups)
         self.P = len(self.groups)
@@ -127,7 +132,7 @@ class Problem:
         h = hashlib.sha256()
         h.update(self.rec.fingerprint().encode())
         h.update(json.dumps([self.names, self.g0.tolist(), self.model_name, self.rtol, self.atol, self.n_sub,
-                             self.highpass_hz,
+                             self.highpass_hz, self.measured_feedback,
                              list(extra)]).encode())
         h.update(json.dumps({k: float(v) for k, v in self.p0.to_dict().items()}).encode())
         return h.hexdigest()[:16]
@@ -251,6 +256,7 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
     return {
         "recording": str(prob.rec.path), "recording_fingerprint": prob.rec.fingerprint(),
         "model": prob.model_name, "optimizer": optimizer, "highpass_hz": prob.highpass_hz,
+        "controller_reads": "recorded encoders" if prob.measured_feedback else "model encoders",
         "signals": list(prob.signals), "n_residuals": prob.m,
         "estimated": prob.names,
         "parameters": params,

@@ -12,7 +12,11 @@ of the noise-scaled outputs,
     F = JᵀJ,   J = ∂(y/σ)/∂z   (all 9 signals, σ from the sensors and the controller,
                                 :func:`identification.recording.noise_sigmas`),
 
-whose inverse is the Cramér–Rao bound: the smallest covariance any unbiased estimate from
+J as ``identify`` will compute it: with a controller sampled once per sample the replay's
+controller reads the recorded encoders (:func:`identification.replay.reads_recorded_encoders`),
+so J is taken with the controller's input held at the noise-free experiment's encoders (the
+voltage the same whatever the parameters; the arm's response to it carries the information).
+Its inverse is the Cramér–Rao bound: the smallest covariance any unbiased estimate from
 that experiment can have; ``√(F⁻¹)ᵢᵢ`` is the relative standard deviation of group i.
 
 Criterion: a D-optimal design regularised at the target precision,
@@ -109,7 +113,10 @@ class _Design:
         if self.cycles:
             meta["controller"] = {"kp": list(ro.kp), "kd": list(ro.kd),
                                   "sample_period_s": opts.controller_period}
-        self.sigma = jnp.asarray(noise_sigmas(meta, OUTPUTS))
+        # identify replays a controller that runs once per sample on the recorded encoders
+        # (replay.loop_setup(measured_feedback=True)): the information is that replay's
+        self.measured = self.cycles == 1
+        self.sigma = jnp.asarray(noise_sigmas(meta, OUTPUTS, measured_feedback=self.measured))
         self.t = jnp.asarray(t)
         self.period = opts.duration / opts.periods
         self.centre = jnp.asarray(WORKSPACE_CENTRE)
@@ -133,7 +140,7 @@ class _Design:
     def voltage(self, v, t):
         return multisine(self.freqs, self.phases, jnp.exp(v), t)
 
-    def setup(self, a, b, v=None, t=None):
+    def setup(self, a, b, v=None, t=None, measured=None):
         t = self.t if t is None else t
         q, _, _ = _fourier(a, b, self.period, self.centre, t)
         ro = self.opts.record
@@ -142,7 +149,7 @@ class _Design:
                          kp=jnp.asarray(ro.kp, float), ki=jnp.asarray(ro.ki, float),
                          kd=jnp.asarray(ro.kd, float), kaw=jnp.asarray(ro.kaw, float),
                          u_ff=hold_voltage(self.p, q[0]), umax=jnp.asarray(self.umax),
-                         ratio=motor_to_link_ratio(self.p), cycles=self.cycles,
+                         ratio=motor_to_link_ratio(self.p), cycles=self.cycles, measured=measured,
                          delay=int(ro.delay) if self.cycles else 0)
 
     def init_voltage(self):
@@ -151,18 +158,21 @@ class _Design:
         amp = 0.05 * self.umax / math.sqrt(F / 2.0)
         return jnp.log(jnp.broadcast_to(jnp.asarray(amp)[:, None], (3, F)))
 
-    def outputs(self, z, a, b, v=None, t=None):
-        y, _ = closed_loop_fixed(self.model, scale_groups(self.p, self.groups, z), self.setup(a, b, v, t),
-                                 n_sub=self.n_sub)
+    def outputs(self, z, a, b, v=None, t=None, measured=None):
+        y, _ = closed_loop_fixed(self.model, scale_groups(self.p, self.groups, z),
+                                 self.setup(a, b, v, t, measured), n_sub=self.n_sub)
         return y
 
     def sensitivities(self, a, b, v=None, t=None):
         """``J = ∂(y/σ)/∂z`` as identification sees it (``identify --highpass``), ``(n, 9, P)``,
         by forward mode, and the simulated outputs ``y`` ``(n, 9)``."""
         z = jnp.zeros(len(self.groups))
+        # with the recorded encoders as the controller's input, the voltage is the one the
+        # noise-free experiment computes, whatever the parameters
+        measured = self.outputs(z, a, b, v, t)[:, :3] if self.measured else None
 
         def scaled(zz):
-            y = self.outputs(zz, a, b, v, t)
+            y = self.outputs(zz, a, b, v, t, measured)
             return y / self.sigma, y
 
         (_, y), (J, _) = jax.vmap(lambda e: jax.jvp(scaled, (z,), (e,)),

@@ -316,7 +316,7 @@ def save_recording(path: str | os.PathLike, columns: dict[str, np.ndarray], meta
     return path, side
 
 
-def noise_sigmas(meta: dict, cols=OUTPUTS) -> np.ndarray:
+def noise_sigmas(meta: dict, cols=OUTPUTS, *, measured_feedback: bool = False) -> np.ndarray:
     r"""Per-output measurement standard deviation implied by the sidecar: quantization q/√12 for
     the encoders, ``voltage_noise_std`` for the voltages.
 
@@ -326,13 +326,16 @@ def noise_sigmas(meta: dict, cols=OUTPUTS) -> np.ndarray:
     ``σ_u² = σ_ADC² + (kp² + 2·kd²/T²)·q²/12``, q the motor encoder's resolution in link units
     (``encoder_resolution`` / ``motor_to_link_ratio``). The replay sees the exact encoder
     angle (rounding has no useful derivative), so this is the noise it cannot explain.
+    ``measured_feedback``: the replay's controller reads the recorded encoders
+    (:func:`identification.replay.loop_setup`), computes the voltage the drive computed, and the
+    logged voltage differs from it by the ADC's noise alone.
     """
     res = meta.get("encoder_resolution", {})
     ctrl = meta.get("controller") or {}
     jitter = np.zeros(3)
     T = ctrl.get("sample_period_s")
     ratio = meta.get("motor_to_link_ratio")
-    if T is not None and ratio is not None:
+    if T is not None and ratio is not None and not measured_feedback:
         kp = np.asarray(vec3(ctrl.get("kp", 0.0), "kp", "sidecar"))
         kd = np.asarray(vec3(ctrl.get("kd", 0.0), "kd", "sidecar"))
         q = np.array([float(res.get(c, 0.0)) for c in MOTOR_COLS]) / np.asarray(vec3(ratio, "ratio", "sidecar"))

@@ -8,6 +8,13 @@ voltage): the simulation stays next to the arm for
 the whole recording however long it is, because the same feedback that held the real arm
 holds the model; the voltages are an *output* of the simulation and are compared with the
 logged ones.
+
+A sampled-data controller that runs once per sample is replayed on the recorded encoders
+(:func:`reads_recorded_encoders`): the replay's controller then computes, sample by sample,
+the voltage the drive computed, from the readings the drive had, and the model's arm is driven
+by it. The quantization's effect on the loop (a voltage jitter that moves the real arm by a
+count or two, slowly and differently in every run) is then in the model's input as it was in
+the arm's, and what is left in the residuals is the sensors' own noise.
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ from robotau_jax.references import AbstractReference, SampledReference
 from robotau_jax.simulate import simulate
 
 from .io import DataError
-from .recording import EXC_COLS, REF_COLS, Recording, controller_cycles, vec3
+from .recording import EXC_COLS, MOTOR_COLS, REF_COLS, Recording, controller_cycles, vec3
 
 # Sample-aligned fixed steps (:func:`closed_loop_fixed`): RK4 substeps per sample, as many as
 # make dt·|λ|max ≤ H_LAMBDA for the fastest closed-loop mode at the start (9 on the shipped
@@ -36,6 +43,11 @@ from .recording import EXC_COLS, REF_COLS, Recording, controller_cycles, vec3
 # differences of the adaptive solve at rtol 1e-12 to 1e-3 (tests/test_identification.py);
 # benchmarks/identification_profile.py times it against the adaptive solve.
 H_LAMBDA = 1.0
+# Replayed on the recorded encoders the model's arm is not held by the feedback, so the
+# integration error accumulates over the recording instead of being corrected: on a 30 s,
+# 1 kHz recording 2 substeps (dt·|λ| = 0.53) shift the first belts' estimates by up to 1.9σ
+# against 8, which dt·|λ| ≤ 0.4 (3 substeps) brings to about a fifth of that (RK4: error ∝ dt⁴).
+H_LAMBDA_RECORDED_ENCODERS = 0.4
 
 SIM_RTOL = 1e-8
 SIM_ATOL = 1e-10
@@ -62,6 +74,7 @@ class LoopSetup(eqx.Module):
     umax: jax.Array
     ratio: jax.Array | None = None              # encoder → link units; None: the params' nominal
     u_exc: jax.Array | None = None              # (n, 3) voltage added to the PID's output (sampled-data)
+    measured: jax.Array | None = None           # (n, 3) motor encoders the sampled controller read (rad)
     cycles: int = eqx.field(static=True, default=0)
     delay: int = eqx.field(static=True, default=0)
 
@@ -71,7 +84,23 @@ def reference_velocity(t: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.gradient(q, t, axis=0)
 
 
-def loop_setup(rec: Recording, p: Params) -> LoopSetup:
+def reads_recorded_encoders(rec: Recording) -> bool:
+    """Whether the recording holds every reading its controller acted on: a sampled-data
+    controller that runs once per sample, and the three motor encoder columns (what it reads).
+
+    Then the replay's controller reads those columns instead of the simulated encoders
+    (``loop_setup(measured_feedback=True)``): its voltage is the one the drive computed, so the
+    encoders' quantization, which went round the real loop as a voltage jitter and moved the
+    arm, drives the model's arm in the same way, and the model has no error left but the
+    sensors' own (the closed-loop identification's direct method)."""
+    c = rec.meta.get("controller") or {}
+    if not rec.closed_loop or c.get("sample_period_s") is None:
+        return False
+    return (controller_timing(c, float(np.median(np.diff(rec.t))))["cycles"] == 1
+            and all(k in rec.columns for k in MOTOR_COLS))
+
+
+def loop_setup(rec: Recording, p: Params, *, measured_feedback: bool = False) -> LoopSetup:
     if not rec.closed_loop:
         raise DataError(f"{rec.path}: identification needs the controller that ran (sidecar "
                         "'controller' with gains) and the reference columns; open-loop replay of "
@@ -83,6 +112,11 @@ def loop_setup(rec: Recording, p: Params) -> LoopSetup:
     lim = rec.meta.get("voltage_limit")
     umax = (np.asarray(vec3(lim, "voltage_limit", side)) if lim is not None
             else np.asarray(voltage_limits(p), float))
+    timing = controller_timing(c, float(np.median(np.diff(t))))
+    if measured_feedback and (timing["cycles"] != 1 or any(k not in rec.columns for k in MOTOR_COLS)):
+        raise DataError(f"{side}: the recorded encoders are the controller's input only for a "
+                        "sampled-data controller that runs once per sample, with all three motor "
+                        "encoder columns")
     return LoopSetup(
         ts=jnp.asarray(t), ref_q=jnp.asarray(q), ref_qd=jnp.asarray(reference_velocity(t, q)),
         kp=jnp.asarray(vec3(c["kp"], "kp", side)), ki=jnp.asarray(vec3(c.get("ki", 0.0), "ki", side)),
@@ -93,7 +127,9 @@ def loop_setup(rec: Recording, p: Params) -> LoopSetup:
                if "motor_to_link_ratio" in rec.meta else None),
         u_exc=(jnp.asarray(np.column_stack([rec.columns[k] for k in EXC_COLS]))
                if EXC_COLS[0] in rec.columns else None),
-        **controller_timing(c, float(np.median(np.diff(t)))))
+        measured=(jnp.asarray(np.column_stack([rec.columns[k] for k in MOTOR_COLS]))
+                  if measured_feedback else None),
+        **timing)
 
 
 def controller_timing(c: dict, h: float) -> dict:
@@ -156,12 +192,14 @@ def _pid(p: Params, setup: LoopSetup, x0) -> PID:
 
 def substeps(model, p: Params, setup: LoopSetup) -> int:
     """RK4 substeps per sample (per controller period for a sampled-data controller) for
-    :func:`closed_loop_fixed`: dt·|λ|max ≤ :data:`H_LAMBDA`, λ the eigenvalues of the closed
+    :func:`closed_loop_fixed`: dt·|λ|max ≤ :data:`H_LAMBDA` (:data:`H_LAMBDA_RECORDED_ENCODERS`
+    for a controller that reads the recorded encoders), λ the eigenvalues of the closed
     loop's Jacobian at the starting equilibrium (with the continuous PID: the fastest modes are
     the plant's own)."""
     lam = np.linalg.eigvals(np.asarray(_closed_loop_jacobian(model, p, setup)))
     h = float(setup.ts[1] - setup.ts[0]) / max(setup.cycles, 1)    # per controller period
-    return max(1, int(np.ceil(h * float(np.max(np.abs(lam))) / H_LAMBDA)))
+    bound = H_LAMBDA if setup.measured is None else H_LAMBDA_RECORDED_ENCODERS
+    return max(1, int(np.ceil(h * float(np.max(np.abs(lam))) / bound)))
 
 
 @eqx.filter_jit
@@ -256,18 +294,24 @@ def _sampled_loop(model, p: Params, setup: LoopSetup, *, n_sub: int, quantum=Non
     ts, nc = setup.ts, setup.cycles
     motor = jnp.array(MOTOR)
 
-    def measure(y):
+    if setup.measured is not None and nc != 1:
+        raise ValueError("closed_loop_fixed: the recorded encoders can be the controller's input "
+                         "only where it runs once per sample")
+
+    def measure(y, k):
+        if setup.measured is not None:
+            return setup.measured[k] / ratio
         th = y[motor]
         if quantum is not None:
             q, off = quantum
             th = jnp.round((th + off) / q) * q - off
         return th / ratio
 
-    def control(c, y, k, frac, T):
+    def control(c, y, k, frac, T, at=None):
         x, q_prev, u_pending = c
         q_ref = setup.ref_q[k] + frac * (setup.ref_q[k + 1] - setup.ref_q[k])
         qd_ref = setup.ref_qd[k] + frac * (setup.ref_qd[k + 1] - setup.ref_qd[k])
-        q = measure(y)
+        q = measure(y, k if at is None else at)
         e = q_ref - q
         u_raw = setup.kp * e + x + setup.kd * (qd_ref - (q - q_prev) / T) + setup.u_ff
         if setup.u_exc is not None:
@@ -301,12 +345,12 @@ def _sampled_loop(model, p: Params, setup: LoopSetup, *, n_sub: int, quantum=Non
         (y, c), us = jax.lax.scan(cycle, carry, jnp.arange(nc, dtype=ts.dtype))
         return (y, c), (carry[0], us[0])
 
-    q0 = measure(y0)
+    q0 = measure(y0, 0)
     c0 = (u_hold - setup.u_ff, q0, u_hold)
     (yN, cN), (ys, us) = jax.lax.scan(sample, (y0, c0), jnp.arange(ts.shape[0] - 1))
     # the last sample: its state and the voltage the controller computes there
     k_last = ts.shape[0] - 2
-    _, _, uN = control(cN, yN, k_last, 1.0, (ts[-1] - ts[-2]) / nc)
+    _, _, uN = control(cN, yN, k_last, 1.0, (ts[-1] - ts[-2]) / nc, at=k_last + 1)
     ys = jnp.concatenate([ys, yN[None]])
     us = jnp.concatenate([us, uN[None]])
     out = jnp.concatenate([ys[:, motor], ys[:, jnp.array(LINK)], us], axis=1)

@@ -110,11 +110,22 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
     assert "u_exc_v" in recording.columns and recording.n == 1001
     from robotau_jax.params import load_params
 
-    prob = Problem(recording, load_params(TRUTH), [("KT2v",), ("KT1h",), ("Jmv", "Jp1v")])
-    assert prob.setup.cycles == 1 and prob.setup.u_exc is not None
+    groups = [("KT2v",), ("KT1h",), ("Jmv", "Jp1v")]
+    prob = Problem(recording, load_params(TRUTH), groups)
+    assert prob.setup.cycles == 1 and prob.setup.u_exc is not None and prob.measured_feedback
     z = jnp.array([0.05, -0.1, 0.08])
-    r0 = np.asarray(prob.primal_residual(jnp.zeros(3)))
-    assert np.sqrt(np.mean(r0 ** 2)) < 1.6        # the exact loop, quantization jitter as noise
+    r0 = np.asarray(prob.primal_residual(jnp.zeros(3))).reshape(recording.n, -1)
+    # the controller reads the recorded encoders: its voltage is the drive's, the logged one
+    # differs by the ADC noise only, and the encoders by their quantization only
+    rms = np.sqrt(np.mean(r0 ** 2, axis=0))
+    u = [prob.signals.index(c) for c in ("u_b", "u_h", "u_v")]
+    assert np.all(np.abs(rms[u] - 1.0) < 0.15), rms
+    assert np.sqrt(np.mean(r0 ** 2)) < 1.15, rms
+    # the simulated encoders in the controller instead: the quantization's jitter is noise the
+    # replay cannot explain (stated in the voltages' σ), and it moved the arm
+    sim = Problem(recording, load_params(TRUTH), groups, measured_feedback=False)
+    r_sim = np.asarray(sim.primal_residual(jnp.zeros(3)))
+    assert not sim.measured_feedback and np.sqrt(np.mean(r_sim ** 2)) > np.sqrt(np.mean(r0 ** 2))
     J = np.asarray(jax.jit(jax.jacfwd(lambda zz: prob.residual(zz)))(z))
     f = jax.jit(lambda zz: prob.residual(zz, forward=False))
     h = 1e-6

@@ -67,7 +67,9 @@ def register(subparsers, parent):
     p.add_argument("--highpass", type=O.positive, default=None, metavar="HZ",
                    help="fit the residuals high-passed above HZ (a centred moving average of 1/HZ s "
                         "subtracted from simulated and measured signals alike): for a quantized "
-                        "sampled-data loop, whose slow wander of a count or two no replay follows")
+                        "sampled-data loop replayed on the model's encoders (a controller with "
+                        "several cycles per sample), whose slow wander of a count or two that "
+                        "replay cannot follow")
     p.add_argument("--window", type=O.positive, default=None, metavar="S",
                    help="fit every start to the first S seconds first, take each drive's groups "
                         "from the start that explains that drive's signals best (also trying each "
@@ -140,7 +142,8 @@ def cmd_identify(args):
                    lr=args.lr, highpass_hz=args.highpass, window_s=args.window, **cap,
                    progress=not (args.no_progress or getattr(args, "json", False)))
     lines = [f"wrote {args.out}: converged={res['converged']} after {res['iterations']} iterations, "
-             f"{res['wall_time_s']:.0f} s; cost {res['fit']['cost']:.1f}, sigma_hat {res['fit']['sigma_hat']:.3f}"]
+             f"{res['wall_time_s']:.0f} s; cost {res['fit']['cost']:.1f}, sigma_hat {res['fit']['sigma_hat']:.3f}; "
+             f"controller replayed on the {res['controller_reads']}"]
     for name, g in res["groups"].items():
         mark = "identifiable" if name in res["identifiable"] else "not identifiable"
         std = f"{g['rel_std_pct']:.3g} %" if g["rel_std_pct"] is not None else "inf"
