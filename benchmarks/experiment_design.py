@@ -107,7 +107,8 @@ def limits(p, opts: DesignOptions, exp, names) -> dict:
 def description_error(tmp: Path, seed: int = 3) -> dict:
     """σ̂ at the true parameters of a 6 s, 1 kHz recording of the shipped truth made with a
     sampled-data PID (record's random trajectory, no added voltage), replayed as the sidecar
-    describes it (sampled) and as if the PID had been continuous."""
+    describes it (sampled: the controller on the recorded encoders), as sampled but with the
+    controller on the model's (unquantized) encoders, and as if the PID had been continuous."""
     from identification.identify import Problem
     from identification.parametrization import parse_estimate
     from identification.recording import load_recording
@@ -122,8 +123,10 @@ def description_error(tmp: Path, seed: int = 3) -> dict:
     cont["controller"]["velocity"] = "exact"
     save_recording(tmp / "continuous.csv", cols, cont)
     out = {}
-    for name in ("sampled", "continuous"):
-        prob = Problem(load_recording(tmp / f"{name}.csv"), p, parse_estimate("unknown"))
+    for name, csv, recorded in (("sampled", "sampled", None), ("sampled, model's encoders", "sampled", False),
+                                ("continuous", "continuous", None)):
+        prob = Problem(load_recording(tmp / f"{csv}.csv"), p, parse_estimate("unknown"),
+                       measured_feedback=recorded)
         r = np.asarray(prob.primal_residual(np.zeros(prob.P))).reshape(-1, len(prob.signals))
         out[name] = {"sigma_hat_at_truth": float(np.sqrt(np.mean(r ** 2))),
                      "per_signal": dict(zip(prob.signals, np.sqrt(np.mean(r ** 2, axis=0)).tolist()))}

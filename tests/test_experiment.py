@@ -40,6 +40,22 @@ def test_quantization_jitter_of_a_sampled_pid_is_in_the_voltage_noise():
     assert noise_sigmas(continuous, ("u_b",))[0] == pytest.approx(0.05)
 
 
+def test_only_a_controller_sampled_once_per_sample_is_replayed_on_the_recorded_encoders(tmp_path):
+    from identification.replay import loop_setup, reads_recorded_encoders
+    from robotau_jax.params import load_params
+
+    shipped = load_recording(SHIPPED)              # continuous PID
+    assert not reads_recorded_encoders(shipped)
+    with pytest.raises(DataError, match="once per sample"):
+        loop_setup(shipped, load_params(TRUTH), measured_feedback=True)
+    twice = load_recording(_with_sidecar(tmp_path, lambda m: m["controller"].update(sample_period_s=0.0025)))
+    assert twice.meta["controller"]["sample_period_s"] == 0.0025 and not reads_recorded_encoders(twice)
+    (tmp_path / "once").mkdir()
+    once = load_recording(_with_sidecar(tmp_path / "once", lambda m: m["controller"].update(sample_period_s=0.005)))
+    assert reads_recorded_encoders(once)
+    assert loop_setup(once, load_params(TRUTH), measured_feedback=True).measured.shape == (once.n, 3)
+
+
 def test_fit_warnings_name_the_loud_signal_and_the_worse_start():
     assert fit_warnings(1.02, {"r": 1.0, "u_v": 1.1}, [10.0, 10.5], 0) == []
     w = fit_warnings(1.3, {"r": 1.0, "u_v": 5.9}, [10.0, 60.0], 0)
