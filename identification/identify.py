@@ -171,6 +171,12 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     inputs = (rec.path, rec.sidecar) + ((init,) if isinstance(init, (str, os.PathLike)) else ())
     check_outputs([out, plot, ck], inputs)
     Z0 = start_points(prob.P, n_starts, spread, seed)
+    # Replayed on the recorded encoders the fit needs finer steps than the closed loop does
+    # (replay.H_LAMBDA_RECORDED_ENCODERS): the start-finding fits and the approach to the
+    # minimum integrate with the closed loop's steps, and the last iterations with the fine
+    # ones, from where the coarse fit ended (its integration bias is a fraction of a σ to a few
+    # σ: one or two Gauss–Newton steps).
+    coarse = None if prob.adaptive else substeps(prob.model, p0, loop_setup(rec, p0))
     window = None
     if window_s is not None:
         if n_starts < 2 or optimizer != "lm":
@@ -178,13 +184,19 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
                              "the lm optimizer")
         z, window = window_start(
             lambda r: Problem(r, p0, groups, model=model, rtol=sim_rtol, atol=sim_atol,
-                              highpass_hz=highpass_hz),
+                              highpass_hz=highpass_hz, n_sub=coarse),
             rec, Z0, window_s, max_iter=max_iter, progress=progress)
-        log(f"window start: {window['samples']} samples; per drive from starts {window['chosen']}")
+        log(f"window start: {window['samples']} samples; per drive from starts {window['chosen']}"
+            + (f"; then the first {window['refined_s']:.3g} s" if window["refined_s"] else ""))
         Z0 = z[None]
-    fp = prob.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist(), window_s))
-    run = solve.run(prob, Z0, optimizer=optimizer, max_iter=max_iter, lr=lr,
-               checkpoint=ck, resume=resume, progress=progress, callback=callback, fingerprint=fp)
+    polish = (coarse is not None and coarse < prob.n_sub and optimizer == "lm" and Z0.shape[0] == 1)
+    main = Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=coarse) if polish else prob
+    fp = main.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist(), window_s))
+    run = solve.run(main, Z0, optimizer=optimizer, max_iter=max_iter, lr=lr,
+               checkpoint=ck, resume=resume, progress=progress, callback=callback, fingerprint=fp,
+               damping0=window["damping"] if window else None)
+    if polish:
+        run = _polish(prob, run, max_iter=max_iter, progress=progress, callback=callback)
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start)
     result["window_start"] = window
     if not result["fit"]["simulation_ok"]:
@@ -201,6 +213,23 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         if ck is not None and ck.exists():
             ck.unlink()
     return result
+
+
+def _polish(prob: Problem, run: dict, *, max_iter: int, progress: bool, callback) -> dict:
+    """One start's fit continued on ``prob`` (the same objective, finer integration) from where
+    ``run`` ended, with its damping; the two runs' histories joined."""
+    n0 = int(run["iterations"])
+    fine = solve.run(prob, run["Z"], optimizer="lm", max_iter=max(max_iter - n0, 1), lr=0.0,
+                     checkpoint=None, resume=False, progress=progress, callback=callback,
+                     fingerprint="", damping0=float(np.asarray(run["damping"]).reshape(-1)[0]))
+    fine["iterations"] += n0
+    fine["done_at"] = np.where(fine["done_at"] >= 0, fine["done_at"] + n0, fine["done_at"])
+    fine["hist_loss"] = np.concatenate([run["hist_loss"], fine["hist_loss"][1:]])
+    fine["hist_z"] = np.concatenate([run["hist_z"], fine["hist_z"][1:]])
+    fine["elapsed"] += run["elapsed"]
+    fine["resumed"], fine["resumed_at"] = run["resumed"], run["resumed_at"]
+    fine["residual_evaluations"] = run["residual_evaluations"] + fine["residual_evaluations"]
+    return fine
 
 
 def best_fit(prob: Problem, run: dict, k: int):

@@ -160,7 +160,7 @@ def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, opti
 def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, checkpoint: Path | None, resume: bool, progress: bool,
          callback: Callable | None, fingerprint: str, prior_center: np.ndarray | None = None,
          prior_sigma: float | None = None, residual_args=None, ftol: float | None = None,
-         xtol: float | None = None) -> dict:
+         xtol: float | None = None, damping0: float | None = None) -> dict:
     """Run every start in lockstep (vmapped) until each has converged or ``max_iter``; the
     prior on start i is centred at ``prior_center[i]``. With ``checkpoint``, the complete solver
     state of every start is saved after every iteration; ``resume`` continues from it exactly
@@ -170,7 +170,11 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
     (e.g. per-channel weights), passed as ``args=`` to ``problem.residual`` and
     ``problem.primal_residual``; traced, so that a new value does not recompile.
     ``ftol``, ``xtol``: the stop rule's tolerances (:func:`converged`; default :data:`FTOL`,
-    :data:`XTOL`)."""
+    :data:`XTOL`). ``damping0``: LM's starting damping (default :data:`identification.lm.LAMBDA0`),
+    e.g. where a fit of the same problem on part of the recording ended (``run["damping"]``):
+    the damping is relative to the largest curvature, and each taken step lowers it by at most
+    3×, so a fit whose curvatures span ten decades would otherwise spend its first dozen
+    iterations only shrinking it."""
     n, P = Z0.shape
     prior_sigma = PRIOR_SIGMA if prior_sigma is None else prior_sigma
     C = jnp.zeros((n, P)) if prior_center is None else jnp.asarray(prior_center)
@@ -232,6 +236,8 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
         resumed = True
     else:
         state = init_v(Z, args)
+        if damping0 is not None and optimizer == "lm":
+            state = state._replace(lam=jnp.full_like(state.lam, damping0))
         hist_loss = [] if r0 is None else [np.array([0.5 * float(r @ r) for r in r0])]
         hist_z = [np.asarray(Z)]
     bar = progress_bar(max_iter, "identify", enabled=progress)
@@ -266,15 +272,16 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
     finally:
         bar.close()
     final = None
-    evaluations = None
+    evaluations = damping = None
     if optimizer == "lm":                           # residuals and Jacobian at the result
         out = step_v(Z, state, args, jnp.asarray(0, jnp.int32))   # no step tried: r and J only
         final = {"r": np.asarray(out[-1][0]), "J": np.asarray(out[-1][1])}
         evaluations = np.asarray(out[1].evaluations)
+        damping = np.asarray(state.lam)
     if not hist_loss:
         hist_loss.append(0.5 * np.sum(final["r"] ** 2, axis=1))
     return {"Z": np.asarray(Z), "loss": hist_loss[-1], "hist_loss": np.asarray(hist_loss),
             "final": final, "scale": np.asarray(scale),
             "hist_z": np.asarray(hist_z), "done_at": done_at, "iterations": it,
             "elapsed": elapsed0 + time.perf_counter() - t0, "resumed": resumed, "resumed_at": it0,
-            "residual_evaluations": evaluations}
+            "residual_evaluations": evaluations, "damping": damping}

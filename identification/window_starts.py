@@ -17,13 +17,17 @@ starts that go wrong on different drives can be combined:
    these candidates are fitted to the window too: a two-mass chain has a mirror minimum (the
    shaft's inertia moved to the motor and the first belt softened to keep the resonance) that
    every start near it falls into, and which the redistributed starts leave;
-4. each drive's groups are chosen again among all window fits, and the whole recording is
-   fitted from that combination, as one start.
+4. each drive's groups are chosen again among all window fits; on a recording much longer
+   than the window that combination is fitted to its first √(window·duration) seconds (a
+   few seconds, at a fraction of the whole recording's cost per iteration, where the window
+   left each drive's groups tens of their final σ away), and the whole recording is then
+   fitted from there, as one start.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -31,6 +35,11 @@ from . import solve
 
 SHARES = (0.35, 0.5, 0.65)     # motor side's share of motor + intermediate-shaft inertia
 KT1_FACTORS = (0.5, 2.0)       # first belt's stiffness, relative to the combination's
+# The window fits only have to reach their basins' floors for the per-drive choice; the
+# vmapped batch runs until its slowest member stops, and a start stuck in a poor basin creeps
+# on for the whole iteration cap (on a 30 s, 1 kHz recording from ×3 starts the best window
+# costs settle by iteration ~40, the stragglers ran to 150).
+WINDOW_MAX_ITER = 40
 DRIVE_SIGNALS = {"b": ("theta_mb", "theta", "u_b"),
                  "h": ("theta_mh", "r", "u_h"),
                  "v": ("theta_mv", "z", "u_v")}
@@ -102,7 +111,7 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
     win = problem_at(head(rec, window_s))
 
     def fit(Z):
-        run = solve.run(win, Z, optimizer="lm", max_iter=max_iter, lr=0.0, checkpoint=None,
+        run = solve.run(win, Z, optimizer="lm", max_iter=min(max_iter, WINDOW_MAX_ITER), lr=0.0, checkpoint=None,
                         resume=False, progress=progress, callback=None, fingerprint="",
                         prior_center=Z)
         r = run["final"]["r"][:, :win.m] / run["scale"][:, None]
@@ -115,10 +124,19 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
         Zc, rc, cc = fit(C)
         Z, r, costs = np.concatenate([Z, Zc]), np.concatenate([r, rc]), np.concatenate([costs, cc])
     z, chosen = combine(win.groups, list(win.signals), Z, r, costs)
+    refined, its, damping = None, 0, None
+    mid_s = math.sqrt(window_s * rec.duration)
+    if mid_s <= rec.duration / 2:
+        mid = problem_at(head(rec, mid_s))
+        run = solve.run(mid, z[None], optimizer="lm", max_iter=max_iter, lr=0.0, checkpoint=None,
+                        resume=False, progress=progress, callback=None, fingerprint="")
+        z, refined, its = np.asarray(run["Z"][0]), float(mid.rec.duration), int(run["iterations"])
+        damping = float(np.asarray(run["damping"]).reshape(-1)[0])
     return z, {"seconds": float(win.rec.duration), "samples": int(win.rec.n),
                "starts": int(Z0.shape[0]), "redistributed": int(len(C)),
-               "costs": [float(c) for c in costs], "chosen": chosen}
+               "costs": [float(c) for c in costs], "chosen": chosen,
+               "refined_s": refined, "refine_iterations": its, "damping": damping}
 
 
-__all__ = ["DRIVE_SIGNALS", "KT1_FACTORS", "SHARES", "combine", "drive_of", "head",
+__all__ = ["DRIVE_SIGNALS", "KT1_FACTORS", "SHARES", "WINDOW_MAX_ITER", "combine", "drive_of", "head",
            "redistributions", "window_start"]
