@@ -11,7 +11,10 @@ standard deviation (quantization step/√12 for encoders, the ADC noise for volt
     r(z) = [(ŷ_s(t_k; p(z)) − y_s(t_k)) / σ_s]   for every sample k and signal s
 
 over the motor encoders, the link positions and the logged voltages (the controller output
-is an output of the closed loop; DIDIM fits the actuator effort in the same way).
+is an output of the closed loop; DIDIM fits the actuator effort in the same way). A
+controller sampled once per sample reads the recorded encoders in the replay
+(:mod:`identification.replay`): its voltage is then the drive's, and the information is in
+the arm's response to it (closed-loop identification's direct method).
 
 Parameters: base groups in log space (:mod:`identification.parametrization`).
 
@@ -154,7 +157,10 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     :func:`identification.solve.converged`. ``window_s``: the ``n_starts`` starts are first
     fitted to the recording's first ``window_s`` seconds and combined per drive
     (:mod:`identification.window_starts`); the whole recording is then fitted from that one
-    start.
+    start. A sampled-data controller that runs once per sample is replayed on the recorded
+    encoders (:func:`identification.replay.reads_recorded_encoders`); a single start of such a
+    recording is fitted with the closed loop's integration steps up to the minimum and with the
+    finer steps that replay needs for its last iterations.
     """
     t_start = time.perf_counter()
     rec = load_recording(rec_path)

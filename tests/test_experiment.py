@@ -150,6 +150,22 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
         fd = (np.asarray(f(z + e)) - np.asarray(f(z - e))) / (2 * h)
         assert np.linalg.norm(J[:, k] - fd) < 1e-4 * np.linalg.norm(fd), k
 
+    # identify: the closed loop's steps up to the minimum, the finer ones for the last
+    # iterations; the statistics are the fine replay's
+    from identification.identify import identify
+
+    truth = load_params(TRUTH)
+    start = truth.replace(KT2v=truth.KT2v * 1.05, KT1h=truth.KT1h * 0.95, Jmv=truth.Jmv * 1.04)
+    res = identify(rec, estimate="KT2v,KT1h,Jmv+Jp1v", init=start, n_starts=1, progress=False)
+    assert res["controller_reads"] == "recorded encoders" and res["converged"]
+    assert abs(res["fit"]["sigma_hat"] - 1.0) < 0.15
+    for name in ("KT2v", "KT1h", "Jmv+Jp1v"):
+        g = res["groups"][name]
+        true = sum(float(getattr(truth, n)) for n in g["members"])
+        assert abs(g["value"] - true) < 4 * g["std"], (name, g, true)
+    fine = Problem(recording, start, groups)
+    assert fine.n_sub > Problem(recording, start, groups, measured_feedback=False).n_sub
+
 
 def test_highpass_removes_slow_wander_and_keeps_white_noise():
     from identification.statistics import highpass
