@@ -113,7 +113,7 @@ def loop_setup(rec: Recording, p: Params, *, measured_feedback: bool = False) ->
     umax = (np.asarray(vec3(lim, "voltage_limit", side)) if lim is not None
             else np.asarray(voltage_limits(p), float))
     timing = controller_timing(c, float(np.median(np.diff(t))))
-    if measured_feedback and (timing["cycles"] != 1 or any(k not in rec.columns for k in MOTOR_COLS)):
+    if measured_feedback and not reads_recorded_encoders(rec):
         raise DataError(f"{side}: the recorded encoders are the controller's input only for a "
                         "sampled-data controller that runs once per sample, with all three motor "
                         "encoder columns")
