@@ -150,7 +150,8 @@ def main(argv=None) -> int:
     ap.add_argument("--description-error", action="store_true",
                     help="also: a sampled-data recording replayed as sampled and as continuous")
     ap.add_argument("--limits", action="store_true",
-                    help="also: what would bring the groups short of 2 %% there (CRB with 4x the "
+                    help="also: what would bring the groups short of 2 %% there, at the design point and at "
+                         "each truth (CRB with 4x the "
                          "duration, 4x finer encoders, 4x less voltage noise)")
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "experiment_design.json"))
     a = ap.parse_args(argv)
@@ -195,10 +196,15 @@ def main(argv=None) -> int:
                  "worst_error_pct": max(abs(rows[n]["error_pct"]) for n in ident) if ident else None,
                  "worst_error_sigma": max(abs(rows[n]["error_sigma"]) for n in ident) if ident else None,
                  "groups": rows}
+        if a.limits:
+            # the same experiment at this truth: what would bring its short groups to 2 %
+            entry["limits"] = limits(p_true, opts, exp, names)
         res["truths"].append(entry)
         print(f"truth {k}: {len(ident)}/24 within 2 %, worst error {entry['worst_error_pct']:.3g} % / "
               f"{entry['worst_error_sigma']:.3g} sigma, identify {wall:.0f} s ({out['iterations']} iterations), "
               f"sigma_hat {out['fit']['sigma_hat']:.3f}", flush=True)
+        for n, row in entry.get("limits", {}).items():
+            print(f"  limit {n:10s} " + "  ".join(f"{k} {v:.3g} %" for k, v in row.items()), flush=True)
     if a.seeds > 1:
         p_true = new_truth(shipped, 100)
         dd = _Design(p_true, opts, np.arange(int(round(a.duration * a.rate)) + 1) / a.rate)

@@ -127,9 +127,35 @@ def loop_setup(rec: Recording, p: Params, *, measured_feedback: bool = False) ->
                if "motor_to_link_ratio" in rec.meta else None),
         u_exc=(jnp.asarray(np.column_stack([rec.columns[k] for k in EXC_COLS]))
                if EXC_COLS[0] in rec.columns else None),
-        measured=(jnp.asarray(np.column_stack([rec.columns[k] for k in MOTOR_COLS]))
+        measured=(jnp.asarray(np.column_stack([on_count_grid(rec.columns[k], _resolution(rec, k))
+                                               for k in MOTOR_COLS]))
                   if measured_feedback else None),
         **timing)
+
+
+def _resolution(rec: Recording, col: str) -> float | None:
+    res = rec.meta.get("encoder_resolution")
+    return float(res[col]) if isinstance(res, dict) and col in res else None
+
+
+def on_count_grid(x: np.ndarray, q: float | None, *, tol: float = 0.01) -> np.ndarray:
+    """Readings ``x`` of an encoder with resolution ``q`` put back exactly on their grid
+    ``q·(n + c)`` (``c``, the zero's fraction of a count, from the readings' circular mean);
+    readings further than ``tol`` counts from any such grid, or no ``q``, are returned as they are.
+
+    Replayed on its recorded encoders the model's arm runs open loop, driven by the voltage the
+    controller computes from them: a file's rounding of the readings (``%.10g`` of a motor angle
+    is 10⁻⁵ count) reaches that voltage through the derivative term, and integrated over a 30 s
+    recording it moves the replayed arm by a tenth of an encoder count, slowly, which the
+    stiffest groups' estimates take up as several standard deviations of bias."""
+    if not q or q <= 0:
+        return x
+    f = np.asarray(x, float) / q
+    c = float(np.angle(np.mean(np.exp(2j * np.pi * f))) / (2 * np.pi))
+    n = np.round(f - c)
+    if np.max(np.abs(f - c - n)) > tol:
+        return x
+    return q * (n + c)
 
 
 def controller_timing(c: dict, h: float) -> dict:

@@ -56,6 +56,22 @@ def test_only_a_controller_sampled_once_per_sample_is_replayed_on_the_recorded_e
     assert loop_setup(once, load_params(TRUTH), measured_feedback=True).measured.shape == (once.n, 3)
 
 
+def test_recorded_encoder_readings_are_put_back_on_their_count_grid():
+    from identification.replay import on_count_grid
+
+    rng = np.random.default_rng(0)
+    q, zero = 2 * np.pi / 8192, 0.37
+    angle = 40.0 + np.cumsum(rng.normal(size=5000)) * 3 * q
+    exact = (np.round(angle / q + zero) - zero) * q
+    filed = np.array([float(f"{v:.10g}") for v in exact])           # as a CSV stores them
+    assert np.ptp(filed - exact) > 1e-6 * q
+    err = on_count_grid(filed, q) - exact          # what is left: the zero's estimate, a constant
+    assert np.ptp(err) < 1e-12 and abs(err[0]) < 1e-6 * q
+    assert np.array_equal(on_count_grid(angle, q), angle)           # not on any grid: as recorded
+    assert on_count_grid(filed, None) is filed
+    assert np.array_equal(on_count_grid(filed, 1.5 * q), filed)     # another resolution's grid
+
+
 def test_fit_warnings_name_the_loud_signal_and_the_worse_start():
     assert fit_warnings(1.02, {"r": 1.0, "u_v": 1.1}, [10.0, 10.5], 0) == []
     w = fit_warnings(1.3, {"r": 1.0, "u_v": 5.9}, [10.0, 60.0], 0)

@@ -35,7 +35,7 @@ def register(subparsers, parent):
     p.add_argument("--periods", type=O.count, default=15,
                    help="the experiment repeats its period this many times (default 15); the design "
                         "is optimised on one period")
-    p.add_argument("--harmonics", type=O.count, default=6, help="Fourier harmonics per joint (default 6)")
+    p.add_argument("--harmonics", type=O.count, default=10, help="Fourier harmonics per joint (default 10)")
     p.add_argument("--iterations", type=O.count, default=40, help="Adam iterations (default 40)")
     p.add_argument("--margin", type=O.nonnegative, default=0.05,
                    help="fraction of each joint's range kept clear of its limits (default 0.05)")
