@@ -45,7 +45,11 @@ import jax.numpy as jnp
 
 LAMBDA0 = 1e-3
 RHO_MIN = 1e-4
-LAMBDA_RANGE = (1e-12, 1e12)
+# The damping has to fall below the smallest curvature that matters, relative to the largest:
+# with groups whose σ span six decades that is 1e-12 and less, so the floor is a few ε (below
+# it λ·max(diag H) no longer changes H's largest entries), not the customary 1e-12, at which
+# the weakest directions stay damped and the fit's tail converges linearly.
+LAMBDA_RANGE = (1e-15, 1e12)
 RHO_GOOD = 0.75        # a velocity step the Gauss–Newton model predicts this well is taken as it is
 ACCEL_MAX = 0.75       # largest 2‖a‖/‖v‖ of a step that is taken
 TRIES = 4              # damped steps tried per Jacobian before the iteration gives up
