@@ -113,6 +113,7 @@ def loop_setup(rec: Recording, p: Params, *, measured_feedback: bool = False) ->
     umax = (np.asarray(vec3(lim, "voltage_limit", side)) if lim is not None
             else np.asarray(voltage_limits(p), float))
     timing = controller_timing(c, float(np.median(np.diff(t))))
+    resolution = rec.meta.get("encoder_resolution", {})      # checked by load_recording
     if measured_feedback and not reads_recorded_encoders(rec):
         raise DataError(f"{side}: the recorded encoders are the controller's input only for a "
                         "sampled-data controller that runs once per sample, with all three motor "
@@ -127,15 +128,10 @@ def loop_setup(rec: Recording, p: Params, *, measured_feedback: bool = False) ->
                if "motor_to_link_ratio" in rec.meta else None),
         u_exc=(jnp.asarray(np.column_stack([rec.columns[k] for k in EXC_COLS]))
                if EXC_COLS[0] in rec.columns else None),
-        measured=(jnp.asarray(np.column_stack([on_count_grid(rec.columns[k], _resolution(rec, k))
+        measured=(jnp.asarray(np.column_stack([on_count_grid(rec.columns[k], resolution.get(k))
                                                for k in MOTOR_COLS]))
                   if measured_feedback else None),
         **timing)
-
-
-def _resolution(rec: Recording, col: str) -> float | None:
-    res = rec.meta.get("encoder_resolution")
-    return float(res[col]) if isinstance(res, dict) and col in res else None
 
 
 def on_count_grid(x: np.ndarray, q: float | None, *, tol: float = 0.01) -> np.ndarray:
@@ -148,7 +144,7 @@ def on_count_grid(x: np.ndarray, q: float | None, *, tol: float = 0.01) -> np.nd
     is 10⁻⁵ count) reaches that voltage through the derivative term, and integrated over a 30 s
     recording it moves the replayed arm by a few hundredths of an encoder count, slowly, which the
     stiffest groups' estimates take up as several standard deviations of bias."""
-    if not q or q <= 0:
+    if q is None:
         return x
     f = np.asarray(x, float) / q
     c = float(np.angle(np.mean(np.exp(2j * np.pi * f))) / (2 * np.pi))
