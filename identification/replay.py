@@ -141,9 +141,9 @@ def on_count_grid(x: np.ndarray, q: float | None, *, tol: float = 0.01) -> np.nd
 
     Replayed on its recorded encoders the model's arm runs open loop, driven by the voltage the
     controller computes from them: a file's rounding of the readings (``%.10g`` of a motor angle
-    is 10⁻⁵ count) reaches that voltage through the derivative term, and integrated over a 30 s
-    recording it moves the replayed arm by a few hundredths of an encoder count, slowly, which the
-    stiffest groups' estimates take up as several standard deviations of bias."""
+    is 10⁻⁵ count) reaches that voltage through the derivative term, and integrated over a long
+    recording it makes the replayed arm drift slowly, which the stiffest groups' estimates take
+    up as bias."""
     if q is None:
         return x
     f = np.asarray(x, float) / q
