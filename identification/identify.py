@@ -50,6 +50,7 @@ from .parametrization import (group_initial_values, group_name, parse_estimate, 
 from .plots import plot_identification, plot_signals
 from .progress import log
 from .recording import OUTPUTS, Recording, load_recording, noise_sigmas
+from .repeats import N_REPEATS, corrected, simulated_repeats
 from .replay import (SIM_ATOL, SIM_RTOL, closed_loop, closed_loop_fixed, loop_setup,
                      reads_recorded_encoders, substeps)
 from .statistics import covariance, highpass, identifiability, relative_errors
@@ -148,7 +149,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
              sim_rtol: float | None = None, sim_atol: float | None = None,
              lr: float = 0.05, progress: bool = True, checkpoint: str | os.PathLike | None = None,
              callback: Callable | None = None, highpass_hz: float | None = None,
-             window_s: float | None = None) -> dict:
+             window_s: float | None = None, repeats: int = N_REPEATS) -> dict:
     """Identify ``estimate`` from the recording; write RESULT.json atomically; return it.
 
     The closed loop is replayed by fixed RK4 steps per sample (:func:`~identification.replay.closed_loop_fixed`);
@@ -160,7 +161,10 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     start. A sampled-data controller that runs once per sample is replayed on the recorded
     encoders (:func:`identification.replay.reads_recorded_encoders`); a single start of such a
     recording is fitted with the closed loop's integration steps up to the minimum and with the
-    finer steps that replay needs for its last iterations.
+    finer steps that replay needs for its last iterations; its estimate is then corrected for
+    the bias the encoders' quantization inside the loop causes, and its σ is the spread of
+    ``repeats`` simulated repeats of the experiment (:mod:`identification.repeats`; 0: the
+    Gauss–Newton σ and the estimate at the minimum).
     """
     t_start = time.perf_counter()
     rec = load_recording(rec_path)
@@ -203,7 +207,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
                damping0=window["damping"] if window else None)
     if polish:
         run = _polish(prob, run, max_iter=max_iter, progress=progress, callback=callback)
-    result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start)
+    result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start, repeats=repeats, seed=seed)
     result["window_start"] = window
     if not result["fit"]["simulation_ok"]:
         raise RuntimeError(
@@ -253,22 +257,44 @@ def best_fit(prob: Problem, run: dict, k: int):
     return sim, r, J
 
 
-def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start: float) -> dict:
+def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start: float,
+           repeats: int = 0, seed: int = 0) -> dict:
     final = np.asarray(run["loss"], float)
     final = np.where(np.isfinite(final), final, np.inf)
     best = int(np.argmin(final))
-    z = run["Z"][best]
+    z = z_fit = run["Z"][best]
     sim, r, J = best_fit(prob, run, best)
     ok = bool(np.all(np.isfinite(r)))
     st = covariance(J, r)
+    gn_std = st["std"]
+    uncertainty = {"method": "gauss-newton"}
+    if repeats and prob.measured_feedback and ok:
+        t0 = time.perf_counter()
+        rep = simulated_repeats(prob, z, J, n=repeats, seed=seed)
+        z, std = corrected(z, st, rep)
+        st = {**st, "std": std}
+        with np.errstate(invalid="ignore", divide="ignore"):
+            shift = np.abs(z - z_fit) / gn_std
+            wider = std / gn_std
+        fin = np.isfinite(gn_std) & (gn_std <= 0.1)
+        uncertainty = {"method": "simulated repeats", "repeats": repeats,
+                       "wall_s": time.perf_counter() - t0,
+                       "max_bias_in_gauss_newton_sigma": _f(np.max(shift[fin], initial=0.0)),
+                       "max_std_over_gauss_newton": _f(np.max(wider[fin], initial=0.0))}
+        log(f"simulated repeats: {repeats} runs of the experiment at the estimate in "
+            f"{uncertainty['wall_s']:.0f} s; bias removed (up to {uncertainty['max_bias_in_gauss_newton_sigma']:.2g} "
+            f"Gauss–Newton σ), σ up to {uncertainty['max_std_over_gauss_newton']:.2g}× the Gauss–Newton σ")
     ident, unid = identifiability(prob.names, prob.groups, st, p0=prob.p0)
     vals = prob.values(z)
+    fitted = prob.values(z_fit)
     params: dict = {}
     groups: dict = {}
     for k, (g, name) in enumerate(zip(prob.groups, prob.names)):
         rel = float(st["std"][k])
         groups[name] = {"value": float(vals[k]), "std": _f(vals[k] * rel), "initial": float(prob.g0[k]),
                         "rel_std_pct": _f(100 * rel), "members": list(g)}
+        if uncertainty["method"] != "gauss-newton":
+            groups[name].update(fitted=float(fitted[k]), gauss_newton_rel_std_pct=_f(100 * float(gn_std[k])))
         for n in g:
             v0 = float(getattr(prob.p0, n))
             share = v0 / prob.g0[k]
@@ -296,6 +322,7 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
         "estimated": prob.names,
         "parameters": params,
         "groups": groups,
+        "uncertainty": uncertainty,
         "correlation": {"names": prob.names, "matrix": np.round(st["corr"], 6).tolist()},
         "identifiable": ident,
         "unidentifiable": unid,

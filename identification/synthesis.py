@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -149,11 +150,20 @@ def _truth_run(model, p: Params, setup: LoopSetup, res: dict, offsets: dict):
     a sampled-data PID, its exact discrete loop on quantized encoders, RK4 at four times the
     substeps identification uses."""
     if not setup.cycles:
-        return jax.jit(lambda pp, s: closed_loop(model, pp, s, rtol=TRUTH_RTOL, atol=TRUTH_ATOL,
-                                                  max_steps=2_000_000))(p, setup)
+        return _continuous_run(model, p, setup)
     quantum = (jnp.asarray([res[c] for c in MOTOR_COLS]), jnp.asarray([offsets[c] for c in MOTOR_COLS]))
-    n_sub = 4 * substeps(model, p, setup)
-    return jax.jit(lambda pp, s: closed_loop_fixed(model, pp, s, n_sub=n_sub, quantum=quantum))(p, setup)
+    return _sampled_run(model, p, setup, quantum, 4 * substeps(model, p, setup))
+
+
+# compiled once for every recording of the same shape (noise seeds, truths)
+@eqx.filter_jit
+def _continuous_run(model, p, setup):
+    return closed_loop(model, p, setup, rtol=TRUTH_RTOL, atol=TRUTH_ATOL, max_steps=2_000_000)
+
+
+@eqx.filter_jit
+def _sampled_run(model, p, setup, quantum, n_sub: int):
+    return closed_loop_fixed(model, p, setup, n_sub=n_sub, quantum=quantum)
 
 
 def excitation_score(model, p: Params, setup: LoopSetup, groups, sigma: np.ndarray) -> dict:

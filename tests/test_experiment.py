@@ -174,6 +174,9 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
     start = truth.replace(KT2v=truth.KT2v * 1.05, KT1h=truth.KT1h * 0.95, Jmv=truth.Jmv * 1.04)
     res = identify(rec, estimate="KT2v,KT1h,Jmv+Jp1v", init=start, n_starts=1, progress=False)
     assert res["controller_reads"] == "recorded encoders" and res["converged"]
+    # σ and the quantization bias from simulated repeats; the minimum's values kept beside
+    assert res["uncertainty"]["method"] == "simulated repeats" and res["uncertainty"]["repeats"] == 64
+    assert all("fitted" in g and g["gauss_newton_rel_std_pct"] is not None for g in res["groups"].values())
     assert abs(res["fit"]["sigma_hat"] - 1.0) < 0.15
     for name in ("KT2v", "KT1h", "Jmv+Jp1v"):
         g = res["groups"][name]
@@ -219,3 +222,50 @@ def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
                     "--out", str(tmp_path / "rec.csv"))
     assert rc == 2 and "must divide" in d["error"]
     assert not (tmp_path / "rec.csv").exists() and not (tmp_path / "r2.csv").exists()
+
+
+def test_simulated_repeats_scatter_like_recordings_of_the_same_experiment(tmp_path):
+    """identify's simulated repeats of a sampled-data experiment (the drive's loop on quantized
+    encoders whose zeros fall anywhere within a count, replayed on its own encoders) scatter the
+    linearised estimates as recordings of that experiment with other noise seeds do."""
+    import dataclasses
+
+    from identification.experiment import Experiment
+    from identification.recording import save_recording
+    from identification.repeats import simulated_repeats
+    from identification.replay import closed_loop_fixed, loop_setup
+    from identification.synthesis import FourierTrajectory, RecordOptions, synthesize
+    from robotau_jax.params import load_params
+
+    p = load_params(TRUTH)
+    traj = FourierTrajectory.random(np.random.default_rng(3), 1.0, 3, (0.3, 0.05, 0.05))
+    ro = RecordOptions(duration=1.0, sample_rate=1000.0, controller_period=1e-3,
+                       excitation=Experiment(traj), motor_counts_per_rev=1024)
+    recs = []
+    for s in range(16):
+        cols, meta = synthesize(p, seed=s, opts=ro)
+        save_recording(tmp_path / f"rec{s}.csv", cols, meta)
+        recs.append(load_recording(tmp_path / f"rec{s}.csv"))
+    groups = [("KT2v",), ("KT1h",), ("Jmv", "Jp1v")]
+    prob = Problem(recs[0], p, groups)
+    J = prob.jacobian(np.zeros(3))
+    pinv = np.linalg.pinv(J)
+
+    @jax.jit
+    def residual(measured, meas):
+        y, _ = closed_loop_fixed(prob.model, p, dataclasses.replace(prob.setup, measured=measured),
+                                 n_sub=prob.n_sub)
+        return ((y[:, prob.idx] - meas) * prob._w).ravel()
+
+    real = np.array([-(pinv @ np.asarray(residual(
+        loop_setup(rec, p, measured_feedback=True).measured,
+        jnp.asarray(np.column_stack([rec.columns[c] for c in prob.signals]))))) for rec in recs])
+    rep = simulated_repeats(prob, np.zeros(3), J, n=48)
+    sd_real = real.std(axis=0, ddof=1)
+    sd_rep = np.sqrt(np.diag(rep["cov"]))
+    assert np.all((sd_rep / sd_real > 0.6) & (sd_rep / sd_real < 1.6)), (sd_rep, sd_real)
+    se = sd_real * math.sqrt(1 / 16 + 1 / 48)
+    assert np.all(np.abs(real.mean(axis=0) - rep["bias"]) < 3 * se), (real.mean(axis=0), rep["bias"], se)
+    # the model's encoders in the replay's controller: no quantization inside its loop to repeat
+    with pytest.raises(ValueError, match="recorded encoders"):
+        simulated_repeats(Problem(recs[0], p, groups, measured_feedback=False), np.zeros(3), J)

@@ -76,6 +76,11 @@ def register(subparsers, parent):
                         "drive's motor and shaft inertia redistributed), then fit the whole "
                         "recording from that combination (for fast recordings, whose belt modes "
                         "make the fit multimodal; e.g. --starts 8 --spread 2 --window 0.5)")
+    p.add_argument("--repeats", type=O.nonnegative_int, default=None, metavar="N",
+                   help="for a controller replayed on the recorded encoders: N simulated repeats of "
+                        "the experiment at the estimate give the bias the quantization inside the "
+                        "loop causes (removed) and the σ (default 64; 0: the Gauss-Newton σ and "
+                        "the estimate at the minimum)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_identify)
 
@@ -136,6 +141,8 @@ def cmd_identify(args):
     from identification.identify import identify
 
     cap = {} if args.max_iter is None else {"max_iter": args.max_iter}
+    if args.repeats is not None:
+        cap["repeats"] = args.repeats
     res = identify(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
                    model=args.model, out=args.out, plot=args.plot, resume=args.resume,
                    n_starts=args.starts, spread=args.spread, seed=args.seed, optimizer=args.optimizer,
@@ -144,6 +151,11 @@ def cmd_identify(args):
     lines = [f"wrote {args.out}: converged={res['converged']} after {res['iterations']} iterations, "
              f"{res['wall_time_s']:.0f} s; cost {res['fit']['cost']:.1f}, sigma_hat {res['fit']['sigma_hat']:.3f}; "
              f"controller replayed on the {res['controller_reads']}"]
+    if res["uncertainty"]["method"] == "simulated repeats":
+        u = res["uncertainty"]
+        lines.append(f"std from {u['repeats']} simulated repeats of the experiment (up to "
+                     f"{u['max_std_over_gauss_newton']:.2g}x the Gauss-Newton std); quantization bias "
+                     f"removed (up to {u['max_bias_in_gauss_newton_sigma']:.2g} Gauss-Newton std)")
     for name, g in res["groups"].items():
         mark = "identifiable" if name in res["identifiable"] else "not identifiable"
         std = f"{g['rel_std_pct']:.3g} %" if g["rel_std_pct"] is not None else "inf"
@@ -159,7 +171,8 @@ def cmd_identify(args):
                      + ", ".join(f"{c:.6g}" for c in w["costs"])
                      + "; groups per drive from starts " + ", ".join(f"{d} {k}" for d, k in w["chosen"].items()))
     lines += [f"warning: {w}" for w in res["warnings"]]
-    summary = {k: res[k] for k in ("converged", "iterations", "wall_time_s", "identifiable", "warnings")}
+    summary = {k: res[k] for k in ("converged", "iterations", "wall_time_s", "identifiable", "warnings",
+                                   "uncertainty")}
     summary["starts"] = [{k: s[k] for k in ("start", "final_cost", "converged", "iterations")} for s in res["starts"]]
     summary.update(out=args.out, fit=res["fit"], unidentifiable=[u["names"] for u in res["unidentifiable"]])
     emit(args, summary, "\n".join(lines))

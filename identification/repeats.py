@@ -1,0 +1,104 @@
+r"""The experiment repeated in simulation: what the encoders' quantization inside the loop does
+to the estimates.
+
+A controller that reads quantized encoders feeds their quantization error back: the voltage
+it computes, and so the arm's motion, depend on where each reading fell within its count, and
+the error of the next reading depends on that motion. Two runs of the same experiment on the
+same arm differ only in where the encoders' zeros fall within a count, and over such runs the
+quantization error at a given instant does not average to zero: it has a pattern that follows
+the experiment. The Gauss–Newton covariance, which treats the errors as independent of
+everything, then misses a bias of the estimates and understates their spread, by up to a
+factor of two on the groups the quantization error moves most.
+
+:func:`simulated_repeats` measures both at the estimate p̂, as a parametric bootstrap: ``n``
+repeats of the recorded experiment (the drive's discrete loop of
+:func:`~identification.replay.closed_loop_fixed` at p̂, on encoders quantized to the sidecar's
+resolutions with their zeros drawn uniformly within a count; the voltages logged with the
+ADC's noise), each replayed on its own encoders exactly as the recording is, and the
+linearised estimate error of each,
+
+    δ_s = −J⁺ r_s,        J = ∂r/∂z at the estimate,
+
+gives the estimator's bias ``b = mean δ_s`` and its covariance ``cov δ_s`` at p̂ (the bias and
+the spread vary slowly with the parameters: at p̂ they are those at the truth).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .recording import LINK_COLS, MOTOR_COLS, U_COLS
+from .replay import closed_loop_fixed
+
+N_REPEATS = 64
+# the bias is removed along the directions the data determine to this relative σ (log units)
+# or better: there the linearised δ_s describe the estimator; beyond it they are noise
+BIAS_DIRECTIONS_STD = 0.1
+
+
+def simulated_repeats(prob, z: np.ndarray, J: np.ndarray, *, n: int = N_REPEATS,
+                      seed: int = 0) -> dict:
+    """Bias and covariance of the log-group estimates of ``prob`` (an
+    :class:`identification.identify.Problem` replayed on its recorded encoders) at ``z``, from
+    ``n`` simulated repeats of its experiment: ``{"bias": (P,), "cov": (P, P), "n": n}``, in the
+    units of ``z`` (log group values), for the noise the sidecar states (scale ``cov`` by σ̂²
+    where the residuals say more)."""
+    if not prob.measured_feedback:
+        raise ValueError("simulated_repeats: only a replay on the recorded encoders (a sampled-data "
+                         "controller that runs once per sample) has its quantization inside the loop")
+    # the resolutions the residuals' σ = q/√12 state (the sidecar's, or the defaults)
+    q = {c: s * math.sqrt(12.0) for c, s in zip(prob.signals, prob.sigma) if c not in U_COLS}
+    qm = jnp.asarray([q[c] for c in MOTOR_COLS])
+    links = [c for c in LINK_COLS if c in prob.signals]
+    ql = jnp.asarray([q[c] for c in links])
+    li = jnp.asarray([3 + LINK_COLS.index(c) for c in links], dtype=int)
+    ui = jnp.asarray([6 + U_COLS.index(c) for c in U_COLS if c in prob.signals], dtype=int)
+    su = jnp.asarray([s for c, s in zip(prob.signals, prob.sigma) if c in U_COLS])
+    free = dataclasses.replace(prob.setup, measured=None)
+    p = prob.params(jnp.asarray(z))
+
+    @jax.jit
+    def residual(p, free, offsets, key):
+        offm, offl = offsets[:3] * qm, offsets[3:3 + len(links)] * ql
+        y, ok = closed_loop_fixed(prob.model, p, free, n_sub=prob.n_sub, quantum=(qm, offm))
+        meas = y.at[:, :3].set(jnp.round((y[:, :3] + offm) / qm) * qm - offm)
+        meas = meas.at[:, li].set(jnp.round((y[:, li] + offl) / ql) * ql - offl)
+        meas = meas.at[:, ui].add(su * jax.random.normal(key, (y.shape[0], ui.shape[0])))
+        replay = dataclasses.replace(free, measured=meas[:, :3])
+        y_r, ok_r = closed_loop_fixed(prob.model, p, replay, n_sub=prob.n_sub)
+        r = ((y_r[:, prob.idx] - meas[:, prob.idx]) * prob._w).ravel()
+        return r, ok & ok_r
+
+    pinv = np.linalg.pinv(J, rcond=1e-13)
+    rng = np.random.default_rng([seed, 11])
+    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+    deltas = []
+    for s in range(n):
+        r, ok = residual(p, free, jnp.asarray(rng.uniform(size=6)), keys[s])
+        if not bool(ok):
+            raise RuntimeError("simulated repeats: the closed loop fails at the estimate")
+        deltas.append(-(pinv @ np.asarray(r)))
+    d = np.asarray(deltas)
+    return {"bias": d.mean(axis=0), "cov": np.cov(d, rowvar=False), "n": n}
+
+
+def corrected(z: np.ndarray, stats: dict, rep: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The estimate less the repeats' bias, and its relative σ.
+
+    The bias is removed only along the directions the data determine (right singular vectors
+    of J whose σ is at most :data:`BIAS_DIRECTIONS_STD`): in the others the linearisation
+    means little and the bias estimate is mostly the repeats' own scatter. σ: the repeats' spread, scaled by σ̂
+    like the Gauss–Newton covariance, and widened by the bias estimate's own uncertainty
+    (cov/n); infinite where the Gauss–Newton σ is (a direction the data do not see)."""
+    s, Vt, s2 = stats["s"], stats["Vt"], stats["sigma2"]
+    with np.errstate(divide="ignore"):
+        det = math.sqrt(s2) / np.where(s > 0, s, np.nan) <= BIAS_DIRECTIONS_STD
+    V = Vt[det].T
+    b = V @ (V.T @ rep["bias"])
+    std = np.sqrt(np.maximum(np.diag(rep["cov"]), 0.0) * s2 * (1.0 + 1.0 / rep["n"]))
+    return z - b, np.where(np.isfinite(stats["std"]), std, np.inf)
