@@ -188,11 +188,14 @@ def main(argv=None) -> int:
             g = out["groups"][n]
             err = 100 * (g["value"] / truth_g[i] - 1)
             z = (g["value"] - truth_g[i]) / g["std"] if g["std"] else None
-            rows[n] = {"rel_std_pct": g["rel_std_pct"], "error_pct": err, "error_sigma": z}
+            rows[n] = {"rel_std_pct": g["rel_std_pct"], "error_pct": err, "error_sigma": z,
+                       "gauss_newton_rel_std_pct": g.get("gauss_newton_rel_std_pct"),
+                       "fitted_error_pct": 100 * (g.get("fitted", g["value"]) / truth_g[i] - 1)}
         ident = [n for n in names if rows[n]["rel_std_pct"] is not None and rows[n]["rel_std_pct"] <= 100 * TARGET_REL_STD]
         entry = {"truth_seed": 100 + k, "identify_wall_s": wall, "iterations": out["iterations"],
                  "converged": out["converged"], "sigma_hat": out["fit"]["sigma_hat"],
-                 "warnings": out["warnings"], "within_2pct": ident, "n_within_2pct": len(ident),
+                 "warnings": out["warnings"], "uncertainty": out["uncertainty"],
+                 "within_2pct": ident, "n_within_2pct": len(ident),
                  "worst_error_pct": max(abs(rows[n]["error_pct"]) for n in ident) if ident else None,
                  "worst_error_sigma": max(abs(rows[n]["error_sigma"]) for n in ident) if ident else None,
                  "groups": rows}
@@ -213,21 +216,27 @@ def main(argv=None) -> int:
         v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
         F, _ = jax.jit(dd.fisher)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
         bound = crb(np.asarray(F))
-        est = []
+        est, reported = [], []
         for s in range(a.seeds):
             csv = record(p_true, exp, opts, seed=500 + s, path=tmp / f"seed{s}.csv")
             out = identify(csv, estimate="unknown", init=p_true, n_starts=1, progress=False,
                            highpass_hz=a.highpass)
             est.append([math.log(out["groups"][n]["value"]) for n in names])
+            reported.append([out["groups"][n]["rel_std_pct"] or math.inf for n in names])
             print(f"seed {s}: {out['iterations']} iterations", flush=True)
         spread = np.std(np.asarray(est), axis=0, ddof=1)
         ratio = {n: float(spread[i] / bound[i]) for i, n in enumerate(names) if bound[i] <= TARGET_REL_STD}
+        # identify's own σ (the mean over the seeds) against the same spread
+        sig = np.mean(np.asarray(reported), axis=0) / 100
+        reported_ratio = {n: float(spread[i] / sig[i]) for i, n in enumerate(names) if sig[i] <= TARGET_REL_STD}
         res["crb_check"] = {"seeds": a.seeds, "spread_over_crb": ratio,
                             "crb_rel_std_pct": dict(zip(names, (100 * bound).tolist())),
                             "spread_rel_std_pct": dict(zip(names, (100 * spread).tolist())),
-                            "within_1.5": all(1 / 1.5 <= r <= 1.5 for r in ratio.values())}
+                            "within_1.5": all(1 / 1.5 <= r <= 1.5 for r in ratio.values()),
+                            "spread_over_identify_std": reported_ratio}
         print(f"CRB check: spread/CRB in [{min(ratio.values()):.2f}, {max(ratio.values()):.2f}] over "
-              f"{len(ratio)} groups", flush=True)
+              f"{len(ratio)} groups; spread/identify's sigma in [{min(reported_ratio.values()):.2f}, "
+              f"{max(reported_ratio.values()):.2f}] over {len(reported_ratio)}", flush=True)
     if a.description_error:
         res["description_error"] = description_error(tmp)
         print("sigma_hat at the truth, sampled-data recording described as "

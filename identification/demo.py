@@ -105,4 +105,5 @@ def design_record_identify(out_dir, design_at=None, *, duration: float = 6.0, ra
             "predicted_rel_std_pct": {n: float(100 * a) for n, a in zip(d["names"], d["after"])},
             "identified_rel_std_pct": got, "estimate_over_truth": ratio,
             "sigma_hat": res["fit"]["sigma_hat"], "warnings": res["warnings"],
+            "uncertainty": res["uncertainty"],
             "design_s": d["wall_s"], "identify_s": res["wall_time_s"]}

@@ -26,6 +26,7 @@ the spread vary slowly with the parameters: at p̂ they are those at the truth).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -36,6 +37,7 @@ from .recording import LINK_COLS, MOTOR_COLS, U_COLS
 from .replay import closed_loop_fixed
 
 N_REPEATS = 64
+BATCH = 8            # repeats vmapped together (on a CPU, 2.5× the throughput of one at a time)
 # the bias is removed along the directions the data determine to this relative σ (log units)
 # or better: there the linearised δ_s describe the estimator; beyond it they are noise
 BIAS_DIRECTIONS_STD = 0.1
@@ -63,6 +65,7 @@ def simulated_repeats(prob, z: np.ndarray, J: np.ndarray, *, n: int = N_REPEATS,
     p = prob.params(jnp.asarray(z))
 
     @jax.jit
+    @functools.partial(jax.vmap, in_axes=(None, None, 0, 0))
     def residual(p, free, offsets, key):
         offm, offl = offsets[:3] * qm, offsets[3:3 + len(links)] * ql
         y, ok = closed_loop_fixed(prob.model, p, free, n_sub=prob.n_sub, quantum=(qm, offm))
@@ -75,15 +78,16 @@ def simulated_repeats(prob, z: np.ndarray, J: np.ndarray, *, n: int = N_REPEATS,
         return r, ok & ok_r
 
     pinv = np.linalg.pinv(J, rcond=1e-13)
-    rng = np.random.default_rng([seed, 11])
-    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+    m = -(-n // BATCH) * BATCH
+    offsets = jnp.asarray(np.random.default_rng([seed, 11]).uniform(size=(m, 6)))
+    keys = jax.random.split(jax.random.PRNGKey(seed), m)
     deltas = []
-    for s in range(n):
-        r, ok = residual(p, free, jnp.asarray(rng.uniform(size=6)), keys[s])
-        if not bool(ok):
+    for s in range(0, m, BATCH):
+        r, ok = residual(p, free, offsets[s:s + BATCH], keys[s:s + BATCH])
+        if not bool(np.all(ok)):
             raise RuntimeError("simulated repeats: the closed loop fails at the estimate")
-        deltas.append(-(pinv @ np.asarray(r)))
-    d = np.asarray(deltas)
+        deltas.append(-(np.asarray(r) @ pinv.T))
+    d = np.concatenate(deltas)[:n]
     return {"bias": d.mean(axis=0), "cov": np.cov(d, rowvar=False), "n": n}
 
 
