@@ -149,6 +149,7 @@ def _truth_run(model, p: Params, setup: LoopSetup, res: dict, offsets: dict):
     """The recorded run: the adaptive solve at the truth's tolerances for a continuous PID; for
     a sampled-data PID, its exact discrete loop on quantized encoders, RK4 at four times the
     substeps identification uses."""
+    p = jax.tree_util.tree_map(jnp.asarray, p)     # traced, not compiled in as constants
     if not setup.cycles:
         return _continuous_run(model, p, setup)
     quantum = (jnp.asarray([res[c] for c in MOTOR_COLS]), jnp.asarray([offsets[c] for c in MOTOR_COLS]))
