@@ -7,8 +7,8 @@ the error of the next reading depends on that motion. Two runs of the same exper
 same arm differ only in where the encoders' zeros fall within a count, and over such runs the
 quantization error at a given instant does not average to zero: it has a pattern that follows
 the experiment. The Gauss–Newton covariance, which treats the errors as independent of
-everything, then misses a bias of the estimates and understates their spread, by up to a
-factor of two on the groups the quantization error moves most.
+everything, then misses a bias of the estimates and understates their spread, most on the
+groups the quantization error moves most (measured in docs/experiment_design.md).
 
 :func:`simulated_repeats` measures both at the estimate p̂, as a parametric bootstrap: ``n``
 repeats of the recorded experiment (the drive's discrete loop of
@@ -37,7 +37,7 @@ from .recording import LINK_COLS, MOTOR_COLS, U_COLS
 from .replay import closed_loop_fixed
 
 N_REPEATS = 64
-BATCH = 8            # repeats vmapped together (on a CPU, 2.5× the throughput of one at a time)
+BATCH = 8            # repeats vmapped together: small loops run faster batched than one by one
 # the bias is removed along the directions the data determine to this relative σ (log units)
 # or better: there the linearised δ_s describe the estimator; beyond it they are noise
 BIAS_DIRECTIONS_STD = 0.1
@@ -96,9 +96,10 @@ def corrected(z: np.ndarray, stats: dict, rep: dict) -> tuple[np.ndarray, np.nda
 
     The bias is removed only along the directions the data determine (right singular vectors
     of J whose σ is at most :data:`BIAS_DIRECTIONS_STD`): in the others the linearisation
-    means little and the bias estimate is mostly the repeats' own scatter. σ: the repeats' spread, scaled by σ̂
-    like the Gauss–Newton covariance, and widened by the bias estimate's own uncertainty
-    (cov/n); infinite where the Gauss–Newton σ is (a direction the data do not see)."""
+    means little and the bias estimate is mostly the repeats' own scatter. σ: the repeats'
+    spread, scaled by σ̂ like the Gauss–Newton covariance and widened by the bias estimate's
+    own uncertainty (cov/n); infinite where the Gauss–Newton σ is (a direction the data do
+    not see)."""
     s, Vt, s2 = stats["s"], stats["Vt"], stats["sigma2"]
     with np.errstate(divide="ignore"):
         det = math.sqrt(s2) / np.where(s > 0, s, np.nan) <= BIAS_DIRECTIONS_STD
