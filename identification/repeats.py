@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .recording import LINK_COLS, MOTOR_COLS, U_COLS
-from .replay import closed_loop_fixed
+from .replay import closed_loop_fixed, encoder_reading
 
 N_REPEATS = 64
 BATCH = 8            # repeats vmapped together: small loops run faster batched than one by one
@@ -69,8 +69,8 @@ def simulated_repeats(prob, z: np.ndarray, J: np.ndarray, *, n: int = N_REPEATS,
     def residual(p, free, offsets, key):
         offm, offl = offsets[:3] * qm, offsets[3:3 + len(links)] * ql
         y, ok = closed_loop_fixed(prob.model, p, free, n_sub=prob.n_sub, quantum=(qm, offm))
-        meas = y.at[:, :3].set(jnp.round((y[:, :3] + offm) / qm) * qm - offm)
-        meas = meas.at[:, li].set(jnp.round((y[:, li] + offl) / ql) * ql - offl)
+        meas = y.at[:, :3].set(encoder_reading(y[:, :3], qm, offm))
+        meas = meas.at[:, li].set(encoder_reading(y[:, li], ql, offl))
         meas = meas.at[:, ui].add(su * jax.random.normal(key, (y.shape[0], ui.shape[0])))
         replay = dataclasses.replace(free, measured=meas[:, :3])
         y_r, ok_r = closed_loop_fixed(prob.model, p, replay, n_sub=prob.n_sub)

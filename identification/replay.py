@@ -154,6 +154,12 @@ def on_count_grid(x: np.ndarray, q: float | None, *, tol: float = 0.01) -> np.nd
     return q * (n + c)
 
 
+def encoder_reading(x, q, offset):
+    """What an encoder of resolution ``q`` whose zero sits ``offset`` into a count reads at the
+    true angle ``x``: ``round((x + offset)/q)·q − offset`` (NumPy or JAX arrays alike)."""
+    return jnp.round((x + offset) / q) * q - offset
+
+
 def controller_timing(c: dict, h: float) -> dict:
     """``cycles`` and ``delay`` of :class:`LoopSetup` from a sidecar's controller entry (checked
     by :func:`identification.recording.load_recording`): ``sample_period_s`` absent means a
@@ -326,7 +332,7 @@ def _sampled_loop(model, p: Params, setup: LoopSetup, *, n_sub: int, quantum=Non
         th = y[motor]
         if quantum is not None:
             q, off = quantum
-            th = jnp.round((th + off) / q) * q - off
+            th = encoder_reading(th, q, off)
         return th / ratio
 
     def control(c, y, k, frac, T, at=None):

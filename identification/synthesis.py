@@ -29,7 +29,7 @@ from robotau_jax.params import Params
 from .parametrization import BASE_GROUPS_UNKNOWN, scale_groups
 from .recording import (EXC_COLS, FORMAT, LINK_COLS, MOTOR_COLS, REF_COLS, U_COLS, controller_cycles,
                         noise_sigmas)
-from .replay import (TRUTH_ATOL, TRUTH_RTOL, LoopSetup, closed_loop, closed_loop_fixed,
+from .replay import (TRUTH_ATOL, TRUTH_RTOL, LoopSetup, closed_loop, closed_loop_fixed, encoder_reading,
                      reference_velocity, substeps)
 
 WORKSPACE_CENTRE = (math.pi / 2, 0.49, 0.52)
@@ -230,9 +230,9 @@ def _measure(y: np.ndarray, setup: LoopSetup, t, res: dict, offsets: dict, opts:
     for k, c in enumerate(U_COLS):
         cols[c] = y[:, 6 + k] + opts.voltage_noise_std * rng.normal(size=t.size)
     for k, c in enumerate(LINK_COLS):
-        cols[c] = np.round((y[:, 3 + k] + offsets[c]) / res[c]) * res[c] - offsets[c]
+        cols[c] = np.asarray(encoder_reading(y[:, 3 + k], res[c], offsets[c]))
     for k, c in enumerate(MOTOR_COLS):
-        cols[c] = np.round((y[:, k] + offsets[c]) / res[c]) * res[c] - offsets[c]
+        cols[c] = np.asarray(encoder_reading(y[:, k], res[c], offsets[c]))
     for k, c in enumerate(REF_COLS):
         cols[c] = np.asarray(setup.ref_q)[:, k]
     return cols
