@@ -50,7 +50,7 @@ from .parametrization import (group_initial_values, group_name, parse_estimate, 
 from .plots import plot_identification, plot_signals
 from .progress import log
 from .recording import OUTPUTS, Recording, load_recording, noise_sigmas
-from .repeats import N_REPEATS, corrected, simulated_repeats
+from .repeats import BIAS_DIRECTIONS_STD, N_REPEATS, corrected, simulated_repeats
 from .replay import (SIM_ATOL, SIM_RTOL, closed_loop, closed_loop_fixed, loop_setup,
                      reads_recorded_encoders, substeps)
 from .statistics import covariance, highpass, identifiability, relative_errors
@@ -129,8 +129,12 @@ class Problem:
     def residual(self, z, *, forward: bool = True, scale=1.0):
         """Weighted residuals times ``scale``; a failed solve gives :data:`solve.BIG_RESIDUAL` (inf)."""
         y, ok = self.simulate(z, forward=forward)
-        r = (highpass(y[:, self.idx] - self._meas, self._window) * self._w).ravel() * scale
-        return jnp.where(ok, r, solve.BIG_RESIDUAL)
+        return jnp.where(ok, self.weighted(y, self._meas) * scale, solve.BIG_RESIDUAL)
+
+    def weighted(self, y, meas):
+        """The residual vector of simulated outputs ``y`` (n, 9) against measured signals
+        ``meas`` (n, signals): differences (high-passed where asked) over their σ."""
+        return (highpass(y[:, self.idx] - meas, self._window) * self._w).ravel()
 
     def fingerprint(self, extra=()) -> str:
         h = hashlib.sha256()
@@ -276,7 +280,7 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
         with np.errstate(invalid="ignore", divide="ignore"):
             shift = np.abs(z - z_fit) / gn_std
             wider = std / gn_std
-        fin = np.isfinite(gn_std) & (gn_std <= 0.1)
+        fin = np.isfinite(gn_std) & (gn_std <= BIAS_DIRECTIONS_STD)
         uncertainty = {"method": "simulated repeats", "repeats": repeats,
                        "wall_s": time.perf_counter() - t0,
                        "max_bias_in_gauss_newton_sigma": _f(np.max(shift[fin], initial=0.0)),

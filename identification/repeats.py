@@ -74,8 +74,7 @@ def simulated_repeats(prob, z: np.ndarray, J: np.ndarray, *, n: int = N_REPEATS,
         meas = meas.at[:, ui].add(su * jax.random.normal(key, (y.shape[0], ui.shape[0])))
         replay = dataclasses.replace(free, measured=meas[:, :3])
         y_r, ok_r = closed_loop_fixed(prob.model, p, replay, n_sub=prob.n_sub)
-        r = ((y_r[:, prob.idx] - meas[:, prob.idx]) * prob._w).ravel()
-        return r, ok & ok_r
+        return prob.weighted(y_r, meas[:, prob.idx]), ok & ok_r
 
     pinv = np.linalg.pinv(J, rcond=1e-13)
     m = -(-n // BATCH) * BATCH
