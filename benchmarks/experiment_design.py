@@ -143,10 +143,12 @@ def main(argv=None) -> int:
     ap.add_argument("--motor-counts", type=int, default=8192, help="motor encoder counts per revolution")
     ap.add_argument("--highpass", type=float, default=None, help="design for and identify with --highpass HZ")
     ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--starts", type=int, default=4, help="identify's starts (the first at the perturbed guess)")
-    ap.add_argument("--spread", type=float, default=1.5, help="identify's --spread of the other starts")
+    ap.add_argument("--starts", type=int, default=None,
+                    help="identify's starts (the first at the perturbed guess; default identify's)")
+    ap.add_argument("--spread", type=float, default=None, help="identify's --spread of the other starts")
     ap.add_argument("--window", type=float, default=None, metavar="S",
-                    help="identify's --window S (starts fitted to the first S seconds, kept per drive)")
+                    help="identify's --window S (starts fitted to the first S seconds, kept per drive; "
+                         "default identify's, 0: none)")
     ap.add_argument("--description-error", action="store_true",
                     help="also: a sampled-data recording replayed as sampled and as continuous")
     ap.add_argument("--limits", action="store_true",
@@ -180,7 +182,8 @@ def main(argv=None) -> int:
         csv = record(p_true, exp, opts, seed=200 + k, path=tmp / f"rec{k}.csv")
         t0 = time.perf_counter()
         out = identify(csv, estimate="unknown", init=start_from(p_true, 300 + k), n_starts=a.starts,
-                       spread=a.spread, window_s=a.window, progress=False, highpass_hz=a.highpass)
+                       spread=a.spread,
+                       window_s="auto" if a.window is None else (a.window or None), progress=False, highpass_hz=a.highpass)
         wall = time.perf_counter() - t0
         truth_g = group_values(p_true)
         rows = {}

@@ -62,8 +62,9 @@ def design_record_identify(out_dir, design_at=None, *, duration: float = 6.0, ra
     """An identification experiment designed, recorded and identified: ``robotau design`` at
     ``design_at`` (a parameter file, e.g. the result of :func:`identify_shipped`; default the
     shipped truth), ``robotau record --excitation`` of the shipped truth with a sampled-data
-    PID at the sample rate (noise seed ``seed``), ``robotau identify --starts 8 --spread 2
-    --window 0.5`` of that recording from the design point (the drive's controller replayed on
+    PID at the sample rate (noise seed ``seed``), ``robotau identify`` of that recording from
+    the design point (with its default window start: 8 starts within ×3 fitted to the first
+    0.5 s, combined per drive) (the drive's controller replayed on
     the recorded encoders). Writes ``experiment.csv/.json/.png``, ``experiment_recording.csv/.json``,
     ``experiment_result.json`` and ``experiment_identify.png``; returns the predicted and the
     achieved relative σ per group."""
@@ -87,11 +88,9 @@ def design_record_identify(out_dir, design_at=None, *, duration: float = 6.0, ra
         extra={"true_params": SHIPPED_TRUTH.name}))
     rec = out_dir / "experiment_recording.csv"
     save_recording(rec, cols, meta)
-    # the design point's weakly determined groups are far enough off for the fast recording's
-    # belt modes to trap a single start: starts fitted to the first half second, kept per drive
+    # identify's defaults for a recording that resolves the belt modes: the window start
     res = identify(rec, estimate="unknown", init=p_design, out=out_dir / "experiment_result.json",
-                   plot=out_dir / "experiment_identify.png", n_starts=8, spread=2.0, window_s=0.5,
-                   progress=True)
+                   plot=out_dir / "experiment_identify.png", progress=True)
     got = {n: g["rel_std_pct"] for n, g in res["groups"].items()}
     ratio = {}
     for name in res["identifiable"]:

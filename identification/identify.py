@@ -52,9 +52,9 @@ from .progress import log
 from .recording import OUTPUTS, Recording, load_recording, noise_sigmas
 from .repeats import BIAS_DIRECTIONS_STD, N_REPEATS, corrected, simulated_repeats
 from .replay import (SIM_ATOL, SIM_RTOL, closed_loop, closed_loop_fixed, loop_setup,
-                     reads_recorded_encoders, substeps)
+                     oscillatory_modes_hz, reads_recorded_encoders, substeps)
 from .statistics import covariance, highpass, identifiability, relative_errors
-from .window_starts import window_start
+from .window_starts import WINDOW_S, WINDOW_SPREAD, WINDOW_STARTS, resolves_belt_modes, window_start
 
 
 class Problem:
@@ -148,12 +148,12 @@ class Problem:
 
 def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathLike | Params | None = None,
              preset_name: str = "thesis_tables", model: str = "lagrange", out: str | os.PathLike | None = None,
-             plot: str | os.PathLike | None = None, resume: bool = False, n_starts: int = 4,
-             spread: float = 1.5, seed: int = 0, optimizer: str = "lm", max_iter: int = solve.DEFAULT_MAX_ITER,
+             plot: str | os.PathLike | None = None, resume: bool = False, n_starts: int | None = None,
+             spread: float | None = None, seed: int = 0, optimizer: str = "lm", max_iter: int = solve.DEFAULT_MAX_ITER,
              sim_rtol: float | None = None, sim_atol: float | None = None,
              lr: float = 0.05, progress: bool = True, checkpoint: str | os.PathLike | None = None,
              callback: Callable | None = None, highpass_hz: float | None = None,
-             window_s: float | None = None, repeats: int = N_REPEATS) -> dict:
+             window_s: float | str | None = "auto", repeats: int = N_REPEATS) -> dict:
     """Identify ``estimate`` from the recording; write RESULT.json atomically; return it.
 
     The closed loop is replayed by fixed RK4 steps per sample (:func:`~identification.replay.closed_loop_fixed`);
@@ -162,7 +162,13 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     :func:`identification.solve.converged`. ``window_s``: the ``n_starts`` starts are first
     fitted to the recording's first ``window_s`` seconds and combined per drive
     (:mod:`identification.window_starts`); the whole recording is then fitted from that one
-    start. A sampled-data controller that runs once per sample is replayed on the recorded
+    start. ``window_s="auto"`` (the default) chooses it where the recording resolves every
+    oscillatory mode of the closed loop at the initial guess, the belts' among them
+    (:func:`~identification.window_starts.resolves_belt_modes`): then ``window_s`` =
+    :data:`~identification.window_starts.WINDOW_S`, ``n_starts`` =
+    :data:`~identification.window_starts.WINDOW_STARTS` and ``spread`` =
+    :data:`~identification.window_starts.WINDOW_SPREAD` unless given; otherwise no window, 4
+    starts within ×1.5. A sampled-data controller that runs once per sample is replayed on the recorded
     encoders (:func:`identification.replay.reads_recorded_encoders`); a single start of such a
     recording is fitted with the closed loop's integration steps up to the minimum and with the
     finer steps that replay needs for its last iterations; its estimate is then corrected for
@@ -184,6 +190,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         Path(str(out) + ".ckpt.npz") if out is not None else None)
     inputs = (rec.path, rec.sidecar) + ((init,) if isinstance(init, (str, os.PathLike)) else ())
     check_outputs([out, plot, ck], inputs)
+    window_s, n_starts, spread = _start_defaults(rec, prob, p0, window_s, n_starts, spread, optimizer)
     Z0 = start_points(prob.P, n_starts, spread, seed)
     # Replayed on the recorded encoders the fit needs finer steps than the closed loop does
     # (replay.H_LAMBDA_RECORDED_ENCODERS): the start-finding fits and the approach to the
@@ -227,6 +234,24 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         if ck is not None and ck.exists():
             ck.unlink()
     return result
+
+
+def _start_defaults(rec, prob: Problem, p0: Params, window_s, n_starts, spread, optimizer):
+    """``(window_s, n_starts, spread)`` with the defaults resolved (see :func:`identify`)."""
+    if window_s == "auto":
+        fast = (optimizer == "lm" and (n_starts is None or n_starts >= 2)
+                and resolves_belt_modes(rec, oscillatory_modes_hz(prob.model, p0, loop_setup(rec, p0))))
+        window_s = WINDOW_S if fast else None
+        if fast:
+            log(f"{Path(rec.path).name} resolves the belt modes: every start is fitted to its first "
+                f"{WINDOW_S:g} s, each drive's groups taken from the best, then the whole recording "
+                "fitted (window start)")
+    elif window_s is not None and not (isinstance(window_s, (int, float)) and window_s > 0):
+        raise ValueError(f"identify: window_s is a positive number of seconds, 'auto' or None; got {window_s!r}")
+    if window_s is None:
+        return None, 4 if n_starts is None else n_starts, 1.5 if spread is None else spread
+    return (window_s, WINDOW_STARTS if n_starts is None else n_starts,
+            WINDOW_SPREAD if spread is None else spread)
 
 
 def _polish(prob: Problem, run: dict, *, max_iter: int, progress: bool, callback) -> dict:

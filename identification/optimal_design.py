@@ -56,7 +56,7 @@ from .experiment import TARGET_REL_STD, Experiment, Multisine, crb, multisine
 from .parametrization import BASE_GROUPS_UNKNOWN, group_name, scale_groups
 from .progress import log, progress_bar
 from .recording import OUTPUTS, controller_cycles, noise_sigmas
-from .replay import LoopSetup, _closed_loop_jacobian, closed_loop_fixed, substeps
+from .replay import LoopSetup, closed_loop_fixed, oscillatory_modes_hz, substeps
 from .statistics import highpass
 from .synthesis import (WORKSPACE_CENTRE, FourierTrajectory, RecordOptions, _encoder_resolution,
                         fourier_series, saturated_fraction)
@@ -285,8 +285,7 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
     volt = None if v_opt is None else Multisine(np.asarray(d.freqs), np.asarray(d.phases),
                                                 np.exp(np.asarray(v_opt)))
     names = [group_name(g) for g in d.groups]
-    lam = np.linalg.eigvals(np.asarray(_closed_loop_jacobian(d.model, p, d.setup(a_opt, b_opt))))
-    modes = sorted({round(float(abs(l)) / (2 * np.pi), 1) for l in lam if abs(l.imag) > 0.1 * abs(l.real)})
+    modes = oscillatory_modes_hz(d.model, p, d.setup(a_opt, b_opt))
     return {"trajectory": traj, "experiment": Experiment(traj, volt), "names": names,
             "modes_hz": modes,
             "before": crb(np.asarray(F0)), "after": crb(np.asarray(F1)),

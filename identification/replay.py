@@ -244,6 +244,13 @@ def _closed_loop_jacobian(model, p: Params, setup: LoopSetup):
     return jax.jacfwd(field)(s0)
 
 
+def oscillatory_modes_hz(model, p: Params, setup: LoopSetup) -> list[float]:
+    """Frequencies [Hz] of the closed loop's oscillatory modes at the starting equilibrium
+    (eigenvalues λ of its Jacobian with |Im λ| > 0.1·|Re λ|, frequency |λ|/2π), ascending."""
+    lam = np.linalg.eigvals(np.asarray(_closed_loop_jacobian(model, p, setup)))
+    return sorted({round(float(abs(l)) / (2 * np.pi), 1) for l in lam if abs(l.imag) > 0.1 * abs(l.real)})
+
+
 def closed_loop_fixed(model, p: Params, setup: LoopSetup, *, n_sub: int, quantum=None):
     r""":func:`closed_loop` by classical RK4 with ``n_sub`` equal steps inside every sample
     interval (as a drive's own loop would be simulated), as one ``lax.scan``: the same

@@ -40,9 +40,23 @@ KT1_FACTORS = (0.5, 2.0)       # first belt's stiffness, relative to the combina
 # on for the whole iteration cap (on a 30 s, 1 kHz recording from ×3 starts the best window
 # costs settle by iteration ~40, the stragglers ran to 150).
 WINDOW_MAX_ITER = 40
+# The default for a recording that resolves the belt modes (:func:`resolves_belt_modes`): the
+# starts spread over the ×[1/3, 3] a stiffness or inertia guessed from a datasheet can be off
+WINDOW_S = 0.5
+WINDOW_STARTS = 8
+WINDOW_SPREAD = 3.0
 DRIVE_SIGNALS = {"b": ("theta_mb", "theta", "u_b"),
                  "h": ("theta_mh", "r", "u_h"),
                  "v": ("theta_mv", "z", "u_v")}
+
+
+def resolves_belt_modes(rec, modes_hz) -> bool:
+    """Whether a recording sampled at ``rec``'s rate sees every oscillatory mode ``modes_hz`` of
+    the closed loop (the belts' among them: their Nyquist frequency is above the highest) and is
+    long enough for a window of :data:`WINDOW_S` to be a small part of it: the recordings whose
+    fit is multimodal in the belts, and for which :func:`window_start` is the default."""
+    nyquist = 0.5 / float(np.median(np.diff(rec.t)))
+    return bool(modes_hz) and max(modes_hz) < nyquist and rec.duration >= 8 * WINDOW_S
 
 
 def head(rec, seconds: float):
@@ -138,5 +152,6 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
                "refined_s": refined, "refine_iterations": its, "damping": damping}
 
 
-__all__ = ["DRIVE_SIGNALS", "KT1_FACTORS", "SHARES", "WINDOW_MAX_ITER", "combine", "drive_of", "head",
-           "redistributions", "window_start"]
+__all__ = ["DRIVE_SIGNALS", "KT1_FACTORS", "SHARES", "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD",
+           "WINDOW_STARTS", "combine", "drive_of", "head", "redistributions", "resolves_belt_modes",
+           "window_start"]

@@ -93,3 +93,33 @@ def test_redistributed_starts_keep_each_chains_inertia_and_move_its_split():
                 np.testing.assert_array_equal(c[others], z[others])
                 k += 1
     assert redistributions(["KT2v", "c3v"], np.ones(2), np.zeros(2)).shape == (0, 2)
+
+
+def test_window_start_is_the_default_where_the_recording_resolves_the_belt_modes():
+    from types import SimpleNamespace
+
+    import pytest
+
+    from identification.identify import _start_defaults
+    from identification.replay import loop_setup, oscillatory_modes_hz
+    from identification.window_starts import WINDOW_S, WINDOW_SPREAD, WINDOW_STARTS, resolves_belt_modes
+    from robotau_jax.models import Lagrange
+    from robotau_jax.params import preset
+
+    rec = load_recording(REC)                                  # 200 Hz
+    p = preset("thesis_tables")
+    modes = oscillatory_modes_hz(Lagrange(), p, loop_setup(rec, p))
+    assert 100.0 < max(modes) < 500.0, modes                   # the belts: between the two Nyquists
+    assert not resolves_belt_modes(rec, modes)
+    fast = SimpleNamespace(t=np.arange(6001) * 1e-3, duration=6.0)
+    assert resolves_belt_modes(fast, modes)
+    assert not resolves_belt_modes(SimpleNamespace(t=np.arange(1001) * 1e-3, duration=1.0), modes)
+
+    prob = SimpleNamespace(model=Lagrange())
+    assert _start_defaults(rec, prob, p, "auto", None, None, "lm") == (None, 4, 1.5)
+    assert _start_defaults(rec, prob, p, 0.5, None, None, "lm") == (0.5, WINDOW_STARTS, WINDOW_SPREAD)
+    assert _start_defaults(rec, prob, p, 0.5, 3, 2.0, "lm") == (0.5, 3, 2.0)
+    assert _start_defaults(rec, prob, p, None, None, 2.0, "lm") == (None, 4, 2.0)
+    with pytest.raises(ValueError, match="window_s"):
+        _start_defaults(rec, prob, p, -1.0, None, None, "lm")
+    assert WINDOW_S > 0

@@ -57,8 +57,10 @@ def register(subparsers, parent):
     p.add_argument("--out", required=True, help="RESULT.json (written atomically)")
     p.add_argument("--plot", default=None, help="FIG.png: measured vs simulated, residuals, convergence, correlation")
     p.add_argument("--resume", action="store_true", help="continue from RESULT.json.ckpt.npz")
-    p.add_argument("--starts", type=O.count, default=4, help="multi-start: starts perturbed from the guess")
-    p.add_argument("--spread", type=O.factor, default=1.5, help="perturbation factor of the extra starts")
+    p.add_argument("--starts", type=O.count, default=None,
+                   help="multi-start: starts perturbed from the guess (default 4; 8 with a window start)")
+    p.add_argument("--spread", type=O.factor, default=None,
+                   help="perturbation factor of the extra starts (default 1.5; 3 with a window start)")
     p.add_argument("--seed", type=O.integer, default=0)
     p.add_argument("--optimizer", choices=("lm", "optax"), default="lm")
     p.add_argument("--max-iter", type=O.count, default=None,
@@ -70,12 +72,14 @@ def register(subparsers, parent):
                         "sampled-data loop replayed on the model's encoders (a controller with "
                         "several cycles per sample), whose slow wander of a count or two that "
                         "replay cannot follow")
-    p.add_argument("--window", type=O.positive, default=None, metavar="S",
+    p.add_argument("--window", type=O.nonnegative, default=None, metavar="S",
                    help="fit every start to the first S seconds first, take each drive's groups "
                         "from the start that explains that drive's signals best (also trying each "
                         "drive's motor and shaft inertia redistributed), then fit the whole "
-                        "recording from that combination (for fast recordings, whose belt modes "
-                        "make the fit multimodal; e.g. --starts 8 --spread 2 --window 0.5)")
+                        "recording from that combination: for fast recordings, whose belt modes "
+                        "make the fit multimodal. Default: 0.5 s with 8 starts within x3 where the "
+                        "recording resolves every oscillatory mode of the closed loop at the "
+                        "initial guess, else none; 0: none")
     p.add_argument("--repeats", type=O.nonnegative_int, default=None, metavar="N",
                    help="for a controller replayed on the recorded encoders: N simulated repeats of "
                         "the experiment at the estimate give the bias the quantization inside the "
@@ -146,7 +150,8 @@ def cmd_identify(args):
     res = identify(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
                    model=args.model, out=args.out, plot=args.plot, resume=args.resume,
                    n_starts=args.starts, spread=args.spread, seed=args.seed, optimizer=args.optimizer,
-                   lr=args.lr, highpass_hz=args.highpass, window_s=args.window, **cap,
+                   lr=args.lr, highpass_hz=args.highpass,
+                   window_s="auto" if args.window is None else (args.window or None), **cap,
                    progress=not (args.no_progress or getattr(args, "json", False)))
     lines = [f"wrote {args.out}: converged={res['converged']} after {res['iterations']} iterations, "
              f"{res['wall_time_s']:.0f} s; cost {res['fit']['cost']:.1f}, sigma_hat {res['fit']['sigma_hat']:.3f}; "
