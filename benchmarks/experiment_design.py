@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from identification.experiment import TARGET_REL_STD, crb, save_experiment  # noqa: E402
-from identification.optimal_design import DesignOptions, _Design, design  # noqa: E402
+from identification.optimal_design import DesignOptions, _Design, design, predicted_spread  # noqa: E402
 from identification.identify import identify  # noqa: E402
 from identification.parametrization import BASE_GROUPS_UNKNOWN  # noqa: E402
 from identification.recording import save_recording  # noqa: E402
@@ -167,11 +167,18 @@ def main(argv=None) -> int:
     names = d["names"]
     res["design"] = {"wall_s": d["wall_s"], "feasibility": d["feasibility"],
                      "predicted_rel_std_pct": dict(zip(names, (100 * d["after"]).tolist())),
+                     "repeats_rel_std_pct": None if d["after_repeats"] is None
+                     else dict(zip(names, (100 * d["after_repeats"]).tolist())),
+                     "repeats_wall_s": d["repeats_wall_s"],
+                     "identifiable_repeats": None if d["after_repeats"] is None
+                     else int(np.sum(d["after_repeats"] <= TARGET_REL_STD)),
                      "before_rel_std_pct": dict(zip(names, (100 * d["before"]).tolist())),
                      "identifiable_predicted": int(np.sum(d["after"] <= TARGET_REL_STD)),
                      "identifiable_before": int(np.sum(d["before"] <= TARGET_REL_STD))}
     print(f"design: {d['wall_s']:.0f} s, predicted within 2 %: {res['design']['identifiable_before']}/24 "
-          f"before, {res['design']['identifiable_predicted']}/24 designed",
+          f"before, {res['design']['identifiable_predicted']}/24 designed"
+          + ("" if d["after_repeats"] is None else f" ({res['design']['identifiable_repeats']}/24 by the "
+             "simulated repeats)"),
           flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="robotau-design-"))
     exc_csv, _ = save_experiment(tmp / "exc.csv", d)
@@ -219,6 +226,9 @@ def main(argv=None) -> int:
         v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
         F, _ = jax.jit(dd.fisher)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
         bound = crb(np.asarray(F))
+        t_rep = time.perf_counter()
+        expected = predicted_spread(p_true, opts, exp)
+        t_rep = time.perf_counter() - t_rep
         est, reported = [], []
         for s in range(a.seeds):
             csv = record(p_true, exp, opts, seed=500 + s, path=tmp / f"seed{s}.csv")
@@ -237,6 +247,14 @@ def main(argv=None) -> int:
                             "spread_rel_std_pct": dict(zip(names, (100 * spread).tolist())),
                             "within_1.5": all(1 / 1.5 <= r <= 1.5 for r in ratio.values()),
                             "spread_over_identify_std": reported_ratio}
+        if expected is not None:
+            # the design's own prediction with the quantization inside the loop
+            rep_ratio = {n: float(spread[i] / expected[i]) for i, n in enumerate(names)
+                         if expected[i] <= TARGET_REL_STD}
+            res["crb_check"].update({"repeats_rel_std_pct": dict(zip(names, (100 * expected).tolist())),
+                                     "spread_over_repeats": rep_ratio, "repeats_wall_s": t_rep})
+            print(f"spread/predicted (simulated repeats) in [{min(rep_ratio.values()):.2f}, "
+                  f"{max(rep_ratio.values()):.2f}] over {len(rep_ratio)} groups", flush=True)
         print(f"CRB check: spread/CRB in [{min(ratio.values()):.2f}, {max(ratio.values()):.2f}] over "
               f"{len(ratio)} groups; spread/identify's sigma in [{min(reported_ratio.values()):.2f}, "
               f"{max(reported_ratio.values()):.2f}] over {len(reported_ratio)}", flush=True)

@@ -100,6 +100,8 @@ def design_record_identify(out_dir, design_at=None, *, duration: float = 6.0, ra
                       "experiment_result.json", "experiment_identify.png"],
             "within_2pct_before": int(np.sum(d["before"] <= TARGET_REL_STD)),
             "within_2pct_predicted": int(np.sum(d["after"] <= TARGET_REL_STD)),
+            "within_2pct_predicted_repeats": None if d["after_repeats"] is None
+            else int(np.sum(d["after_repeats"] <= TARGET_REL_STD)),
             "within_2pct_identified": int(sum(v is not None and v <= 100 * TARGET_REL_STD for v in got.values())),
             "predicted_rel_std_pct": {n: float(100 * a) for n, a in zip(d["names"], d["after"])},
             "identified_rel_std_pct": got, "estimate_over_truth": ratio,

@@ -163,7 +163,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     fitted to the recording's first ``window_s`` seconds and combined per drive
     (:mod:`identification.window_starts`); the whole recording is then fitted from that one
     start. ``window_s="auto"`` (the default) chooses it where the recording resolves every
-    oscillatory mode of the closed loop at the initial guess, the belts' among them
+    oscillatory mode of the nominal arm's closed loop (``preset_name``), the belts' among them
     (:func:`~identification.window_starts.resolves_belt_modes`): then ``window_s`` =
     :data:`~identification.window_starts.WINDOW_S`, ``n_starts`` =
     :data:`~identification.window_starts.WINDOW_STARTS` and ``spread`` =
@@ -190,7 +190,8 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         Path(str(out) + ".ckpt.npz") if out is not None else None)
     inputs = (rec.path, rec.sidecar) + ((init,) if isinstance(init, (str, os.PathLike)) else ())
     check_outputs([out, plot, ck], inputs)
-    window_s, n_starts, spread = _start_defaults(rec, prob, p0, window_s, n_starts, spread, optimizer)
+    window_s, n_starts, spread = _start_defaults(rec, prob, preset(preset_name), window_s, n_starts,
+                                                 spread, optimizer)
     Z0 = start_points(prob.P, n_starts, spread, seed)
     # Replayed on the recorded encoders the fit needs finer steps than the closed loop does
     # (replay.H_LAMBDA_RECORDED_ENCODERS): the start-finding fits and the approach to the
@@ -236,11 +237,13 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     return result
 
 
-def _start_defaults(rec, prob: Problem, p0: Params, window_s, n_starts, spread, optimizer):
-    """``(window_s, n_starts, spread)`` with the defaults resolved (see :func:`identify`)."""
+def _start_defaults(rec, prob: Problem, nominal: Params, window_s, n_starts, spread, optimizer):
+    """``(window_s, n_starts, spread)`` with the defaults resolved (see :func:`identify`). The
+    belt modes are the nominal arm's (the preset's): an initial guess off by ×3 moves them by
+    up to ×3, and whether a recording resolves them is a property of the recording and the arm."""
     if window_s == "auto":
         fast = (optimizer == "lm" and (n_starts is None or n_starts >= 2)
-                and resolves_belt_modes(rec, oscillatory_modes_hz(prob.model, p0, loop_setup(rec, p0))))
+                and resolves_belt_modes(rec, oscillatory_modes_hz(prob.model, nominal, loop_setup(rec, nominal))))
         window_s = WINDOW_S if fast else None
         if fast:
             log(f"{Path(rec.path).name} resolves the belt modes: every start is fitted to its first "

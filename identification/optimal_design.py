@@ -35,13 +35,21 @@ the simulated voltage inside ``voltage_fraction`` of the limit (so that saturati
 rare). The design is computed on one period of the experiment; a periodic experiment of
 ``periods`` periods has ``periods`` times that information, and the bound is reported for
 the whole experiment by one more simulation.
+
+With a controller on quantized encoders once per sample, the quantization fed back widens the
+estimates' scatter beyond the bound in some groups and narrows it in others; the design then
+also reports the σ ``identify`` will report, from simulated repeats of the designed experiment
+at the design point (:func:`predicted_spread`, :mod:`identification.repeats`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import tempfile
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -55,11 +63,12 @@ from robotau_jax.params import Params
 from .experiment import TARGET_REL_STD, Experiment, Multisine, crb, multisine
 from .parametrization import BASE_GROUPS_UNKNOWN, group_name, scale_groups
 from .progress import log, progress_bar
-from .recording import OUTPUTS, controller_cycles, noise_sigmas
+from .recording import OUTPUTS, controller_cycles, load_recording, noise_sigmas, save_recording
+from .repeats import N_REPEATS, corrected, simulated_repeats
 from .replay import LoopSetup, closed_loop_fixed, oscillatory_modes_hz, substeps
 from .statistics import highpass
 from .synthesis import (WORKSPACE_CENTRE, FourierTrajectory, RecordOptions, _encoder_resolution,
-                        fourier_series, saturated_fraction)
+                        fourier_series, saturated_fraction, synthesize)
 
 PENALTY = 1e4
 
@@ -78,6 +87,7 @@ class DesignOptions:
     voltage_fraction: float = 0.9
     voltage: bool = True                          # design a multisine voltage too (sampled-data PID)
     highpass_hz: float | None = None              # the information of residuals high-passed above this
+    repeats: int = N_REPEATS                      # simulated repeats for the predicted spread (0: none)
     seed: int = 0
     record: RecordOptions = field(default_factory=RecordOptions)   # controller gains, sensors, noise
 
@@ -221,10 +231,39 @@ class _Design:
                 "peak_voltage_fraction": (np.max(np.abs(y[:, 6:9]), axis=0) / self.umax).tolist()}
 
 
+def predicted_spread(p: Params, opts: DesignOptions, experiment: Experiment) -> np.ndarray | None:
+    """The relative σ of every group that ``identify`` will report for ``experiment`` recorded
+    at ``p``: for a controller that runs once per sample, whose encoders' quantization inside
+    the loop widens the scatter beyond the Cramér–Rao bound, the spread of ``opts.repeats``
+    simulated repeats (:mod:`identification.repeats`) of one recording of it made by the
+    recorder at ``p`` (noise seed ``opts.seed``), linearised at ``p``, exactly as ``identify``
+    computes σ at its estimate. None for other controllers (the bound is then the prediction)
+    or ``opts.repeats = 0``."""
+    from .identify import Problem
+    from .parametrization import parse_estimate
+    from .statistics import covariance
+
+    if not opts.repeats or opts.controller_period is None or controller_cycles(
+            1.0 / opts.sample_rate, opts.controller_period) != 1:
+        return None
+    ro = dataclasses.replace(opts.record, duration=opts.duration, sample_rate=opts.sample_rate,
+                             controller_period=opts.controller_period, excitation=experiment)
+    with tempfile.TemporaryDirectory(prefix="robotau-design-") as tmp:
+        path = Path(tmp) / "predicted.csv"
+        save_recording(path, *synthesize(p, seed=opts.seed, opts=ro))
+        prob = Problem(load_recording(path), p, parse_estimate("unknown"), highpass_hz=opts.highpass_hz)
+    z = np.zeros(prob.P)
+    J = prob.jacobian(z)
+    r = np.asarray(prob.primal_residual(z))
+    rep = simulated_repeats(prob, z, J, n=opts.repeats, seed=opts.seed)
+    return corrected(z, covariance(J, r), rep)[1]
+
+
 def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = True) -> dict:
     """The experiment maximising the regularised D-criterion: ``{"trajectory", "before",
-    "after", "history", "feasibility", "wall_s"}`` (before/after: the Cramér–Rao relative σ
-    of every group for the whole experiment, at the starting and the designed excitation)."""
+    "after", "after_repeats", "history", "feasibility", "wall_s"}`` (before/after: the
+    Cramér–Rao relative σ of every group for the whole experiment, at the starting and the
+    designed excitation; after_repeats: :func:`predicted_spread` of the designed one, or None)."""
     import optax
 
     opts = opts or DesignOptions()
@@ -286,9 +325,17 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
                                                 np.exp(np.asarray(v_opt)))
     names = [group_name(g) for g in d.groups]
     modes = oscillatory_modes_hz(d.model, p, d.setup(a_opt, b_opt))
-    return {"trajectory": traj, "experiment": Experiment(traj, volt), "names": names,
+    experiment = Experiment(traj, volt)
+    t_rep = time.perf_counter()
+    spread = predicted_spread(p, opts, experiment)
+    t_rep = time.perf_counter() - t_rep
+    if spread is not None:
+        log(f"design: predicted spread from {opts.repeats} simulated repeats of the experiment in "
+            f"{t_rep:.0f} s")
+    return {"trajectory": traj, "experiment": experiment, "names": names,
             "modes_hz": modes,
-            "before": crb(np.asarray(F0)), "after": crb(np.asarray(F1)),
+            "before": crb(np.asarray(F0)), "after": crb(np.asarray(F1)), "after_repeats": spread,
+            "repeats_wall_s": None if spread is None else t_rep,
             "fisher": np.asarray(F1), "history": hist,
             "feasibility": d.feasibility(a_opt, b_opt, y1[:period_n]) | {
                 "saturated_fraction_all": saturated_fraction(np.asarray(y1)[:, 6:9], d.umax)},

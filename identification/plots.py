@@ -294,11 +294,14 @@ def plot_experiment(path, res: dict) -> None:
     after = np.minimum(100 * np.asarray(res["after"]), cap)
     ax[1, 1].bar(x - 0.2, before, 0.4, label="before (starting excitation)")
     ax[1, 1].bar(x + 0.2, after, 0.4, label="after (designed)")
+    if res.get("after_repeats") is not None:
+        ax[1, 1].plot(x + 0.2, np.minimum(100 * np.asarray(res["after_repeats"]), cap), "k_", ms=9,
+                      mew=2, ls="none", label="after, simulated repeats")
     ax[1, 1].axhline(2.0, color="r", lw=0.8, label="2 %")
     ax[1, 1].set_yscale("log")
     ax[1, 1].set_xticks(x)
     ax[1, 1].set_xticklabels(names, rotation=90, fontsize=7)
-    ax[1, 1].set(ylabel="Cramér–Rao relative std [%]", title="predicted std per group")
+    ax[1, 1].set(ylabel="relative std [%] (bars: Cramér–Rao)", title="predicted std per group")
     ax[1, 1].legend(fontsize=8)
     fig.suptitle(f"designed experiment: {t[-1]:g} s at {fs:g} Hz")
     fig.tight_layout()

@@ -46,6 +46,10 @@ def register(subparsers, parent):
     p.add_argument("--highpass", type=O.positive, default=None, metavar="HZ",
                    help="the information of residuals high-passed above HZ (as identify --highpass HZ "
                         "will fit them)")
+    p.add_argument("--repeats", type=O.nonnegative_int, default=64, metavar="N",
+                   help="for a controller on quantized encoders once per sample: the σ identify "
+                        "will report, from N simulated repeats of the designed experiment (default "
+                        "64; 0: the Cramer-Rao bound only)")
     p.add_argument("--seed", type=O.integer, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_design)
@@ -71,23 +75,33 @@ def cmd_design(args):
                          periods=args.periods, n_harmonics=args.harmonics, iterations=args.iterations,
                          margin=args.margin, max_speed=tuple(args.max_speed),
                          voltage=not (args.no_voltage or args.continuous), seed=args.seed,
+                         repeats=args.repeats,
                          record=RecordOptions(motor_counts_per_rev=args.motor_counts),
                          highpass_hz=args.highpass)
     res = design(p, opts, progress=not (args.no_progress or getattr(args, "json", False)))
     if args.plot:
         plot_experiment(args.plot, res)
     csv, side = save_experiment(args.out, res, protect=[args.params])
-    before = int(sum(b <= 0.02 for b in res["before"]))
-    after = int(sum(a <= 0.02 for a in res["after"]))
+    import numpy as np
+
+    from identification.experiment import TARGET_REL_STD, expected_rel_std
+
+    expected = expected_rel_std(res)
+    rep = res.get("after_repeats")
+    before = int(sum(b <= TARGET_REL_STD for b in res["before"]))
+    after = int(sum(a <= TARGET_REL_STD for a in expected))
+    pct = (lambda x: 100 * float(x) if np.isfinite(x) else None)
     obj = {"experiment": str(csv), "sidecar": str(side), "wall_time_s": res["wall_s"],
            "identifiable_before": before, "identifiable_after": after,
-           "predicted_rel_std_pct": {n: (100 * a if a != float("inf") else None)
-                                     for n, a in zip(res["names"], res["after"])},
+           "predicted_rel_std_pct": {n: pct(a) for n, a in zip(res["names"], expected)},
+           "cramer_rao_rel_std_pct": {n: pct(a) for n, a in zip(res["names"], res["after"])},
            "feasibility": res["feasibility"]}
     lines = [f"wrote {csv} and {side}: {args.duration:g} s at {args.rate:g} Hz, {res['wall_s']:.0f} s; "
-             f"groups predicted within 2 %: {before} before, {after} after"]
-    for n, b, a in zip(res["names"], res["before"], res["after"]):
+             f"groups predicted within 2 %: {before} before, {after} after"
+             + ("" if rep is None else f" (std from {args.repeats} simulated repeats)")]
+    for i, (n, b, a) in enumerate(zip(res["names"], res["before"], res["after"])):
         lines.append(f"  {n:12s} Cramer-Rao std {100 * b:10.3g} % -> {100 * a:10.3g} %"
-                     + ("" if a <= 0.02 else "   (short of 2 %)"))
+                     + ("" if rep is None else f", repeats {100 * rep[i]:10.3g} %")
+                     + ("" if expected[i] <= TARGET_REL_STD else "   (short of 2 %)"))
     emit(args, obj, "\n".join(lines))
     return 0

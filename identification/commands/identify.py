@@ -78,8 +78,8 @@ def register(subparsers, parent):
                         "drive's motor and shaft inertia redistributed), then fit the whole "
                         "recording from that combination: for fast recordings, whose belt modes "
                         "make the fit multimodal. Default: 0.5 s with 8 starts within x3 where the "
-                        "recording resolves every oscillatory mode of the closed loop at the "
-                        "initial guess, else none; 0: none")
+                        "recording resolves every oscillatory mode of the closed loop of the "
+                        "nominal arm (--preset), else none; 0: none")
     p.add_argument("--repeats", type=O.nonnegative_int, default=None, metavar="N",
                    help="for a controller replayed on the recorded encoders: N simulated repeats of "
                         "the experiment at the estimate give the bias the quantization inside the "
