@@ -79,17 +79,11 @@ def crb(F: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(var, 0.0))
 
 
-def expected_rel_std(res: dict) -> np.ndarray:
-    """The relative σ per group that ``identify`` will report for a designed experiment: the
-    spread of the simulated repeats where the design has them (a controller on quantized
-    encoders, once per sample), else the Cramér–Rao bound."""
-    rep = res.get("after_repeats")
-    return np.asarray(res["after"] if rep is None else rep, float)
-
-
 def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, Path]:
     """``EXC.csv`` (t and the three references a controller replays, at the sample rate) and
-    its sidecar ``EXC.json`` (the series, the controller timing, the predicted σ per group)."""
+    its sidecar ``EXC.json`` (the series, the controller timing, the predicted σ per group: the
+    Cramér–Rao bound before and after the design, and the simulated repeats' where the design has
+    them)."""
     path = Path(path)
     side = path.with_suffix(".json")
     check_outputs([path, side], protect)
@@ -102,11 +96,10 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
         u = volt(t)
         cols.update({c: u[:, k] for k, c in enumerate(EXC_COLS)})
     write_table(path, cols, protect=protect)
-    expected = expected_rel_std(res)
+    rep = res.get("after_repeats")
     groups = {n: {"rel_std_pct_before": _pct(b), "rel_std_pct_after": _pct(a),
-                  "rel_std_pct_repeats": None if res.get("after_repeats") is None
-                  else _pct(res["after_repeats"][i]),
-                  "identifiable": bool(expected[i] <= TARGET_REL_STD)}
+                  "rel_std_pct_repeats": None if rep is None else _pct(rep[i]),
+                  "identifiable": bool(a <= TARGET_REL_STD)}
               for i, (n, b, a) in enumerate(zip(res["names"], res["before"], res["after"]))}
     meta = {"format": EXPERIMENT_FORMAT, "duration_s": float(o.duration),
             "sample_rate_hz": float(o.sample_rate),
@@ -122,9 +115,8 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
                        "voltage_fraction": o.voltage_fraction},
             "feasibility": res["feasibility"],
             "predicted": groups,
-            "identifiable_by": "rel_std_pct_repeats" if res.get("after_repeats") is not None
-                               else "rel_std_pct_after",
             "identifiable_after": int(sum(g["identifiable"] for g in groups.values())),
+            "identifiable_repeats": None if rep is None else int(np.sum(np.asarray(rep) <= TARGET_REL_STD)),
             "identifiable_before": int(sum(b <= TARGET_REL_STD for b in res["before"])),
             "wall_time_s": float(res["wall_s"])}
     write_json(side, meta)

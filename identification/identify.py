@@ -221,6 +221,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         run = _polish(prob, run, max_iter=max_iter, progress=progress, callback=callback)
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start, repeats=repeats, seed=seed)
     result["window_start"] = window
+    result["multistart"] = {"starts": int(n_starts), "spread": float(spread), "window_s": window_s}
     if not result["fit"]["simulation_ok"]:
         raise RuntimeError(
             f"{rec.path}: the closed-loop simulation fails at the best estimate (non-finite state or "

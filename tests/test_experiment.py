@@ -134,11 +134,11 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
     assert len(side["predicted"]) == 24 and d["identifiable_after"] == side["identifiable_after"]
     # the σ identify will report: simulated repeats of the experiment (quantization in the loop);
     # the same order as the bound where the data determine a group
-    assert side["identifiable_by"] == "rel_std_pct_repeats"
     for n, g in side["predicted"].items():
         if g["rel_std_pct_after"] is not None and g["rel_std_pct_after"] < 5.0:
             assert 0.5 < g["rel_std_pct_repeats"] / g["rel_std_pct_after"] < 2.0, (n, g)
-        assert g["identifiable"] == (g["rel_std_pct_repeats"] is not None and g["rel_std_pct_repeats"] <= 2.0)
+    assert side["identifiable_repeats"] == d["identifiable_repeats"] == sum(
+        g["rel_std_pct_repeats"] is not None and g["rel_std_pct_repeats"] <= 2.0 for g in side["predicted"].values())
     assert (tmp_path / "exc.png").stat().st_size > 0
     rec = tmp_path / "rec.csv"
     rc, r = run_cli("record", "--params", str(TRUTH), "--excitation", str(exc),

@@ -42,6 +42,8 @@ def test_two_parameters_recovered(rec, tmp_path):
         assert abs(res["parameters"][n]["value"] / v - 1) < 1e-4, (n, res["parameters"][n])
         assert res["parameters"][n]["initial"] != pytest.approx(v)
     assert set(res["identifiable"]) == {"KT2v", "c3v"}
+    # a 1 s, 100 Hz recording does not resolve the belt modes: no window start by default
+    assert res["multistart"] == {"starts": 1, "spread": 1.5, "window_s": None}
     assert set(res["fit"]["rel_err_pct"]) == {"theta_mb", "theta_mh", "theta_mv", "theta", "r", "z",
                                               "u_b", "u_h", "u_v"}
     on_disk = json.loads((tmp_path / "res.json").read_text())

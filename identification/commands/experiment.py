@@ -84,24 +84,24 @@ def cmd_design(args):
     csv, side = save_experiment(args.out, res, protect=[args.params])
     import numpy as np
 
-    from identification.experiment import TARGET_REL_STD, expected_rel_std
+    from identification.experiment import TARGET_REL_STD
 
-    expected = expected_rel_std(res)
     rep = res.get("after_repeats")
     before = int(sum(b <= TARGET_REL_STD for b in res["before"]))
-    after = int(sum(a <= TARGET_REL_STD for a in expected))
+    after = int(sum(a <= TARGET_REL_STD for a in res["after"]))
     pct = (lambda x: 100 * float(x) if np.isfinite(x) else None)
     obj = {"experiment": str(csv), "sidecar": str(side), "wall_time_s": res["wall_s"],
            "identifiable_before": before, "identifiable_after": after,
-           "predicted_rel_std_pct": {n: pct(a) for n, a in zip(res["names"], expected)},
-           "cramer_rao_rel_std_pct": {n: pct(a) for n, a in zip(res["names"], res["after"])},
+           "predicted_rel_std_pct": {n: pct(a) for n, a in zip(res["names"], res["after"])},
+           "identifiable_repeats": None if rep is None else int(sum(r <= TARGET_REL_STD for r in rep)),
+           "repeats_rel_std_pct": None if rep is None else {n: pct(r) for n, r in zip(res["names"], rep)},
            "feasibility": res["feasibility"]}
     lines = [f"wrote {csv} and {side}: {args.duration:g} s at {args.rate:g} Hz, {res['wall_s']:.0f} s; "
              f"groups predicted within 2 %: {before} before, {after} after"
-             + ("" if rep is None else f" (std from {args.repeats} simulated repeats)")]
+             + ("" if rep is None else f" ({obj['identifiable_repeats']} by {args.repeats} simulated repeats)")]
     for i, (n, b, a) in enumerate(zip(res["names"], res["before"], res["after"])):
         lines.append(f"  {n:12s} Cramer-Rao std {100 * b:10.3g} % -> {100 * a:10.3g} %"
-                     + ("" if rep is None else f", repeats {100 * rep[i]:10.3g} %")
-                     + ("" if expected[i] <= TARGET_REL_STD else "   (short of 2 %)"))
+                     + ("" if rep is None else f"; repeats {100 * rep[i]:10.3g} %")
+                     + ("" if a <= TARGET_REL_STD else "   (short of 2 %)"))
     emit(args, obj, "\n".join(lines))
     return 0

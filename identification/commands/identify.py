@@ -177,7 +177,7 @@ def cmd_identify(args):
                      + "; groups per drive from starts " + ", ".join(f"{d} {k}" for d, k in w["chosen"].items()))
     lines += [f"warning: {w}" for w in res["warnings"]]
     summary = {k: res[k] for k in ("converged", "iterations", "wall_time_s", "identifiable", "warnings",
-                                   "uncertainty")}
+                                   "uncertainty", "multistart")}
     summary["starts"] = [{k: s[k] for k in ("start", "final_cost", "converged", "iterations")} for s in res["starts"]]
     summary.update(out=args.out, fit=res["fit"], unidentifiable=[u["names"] for u in res["unidentifiable"]])
     emit(args, summary, "\n".join(lines))
