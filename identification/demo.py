@@ -63,9 +63,9 @@ def design_record_identify(out_dir, design_at=None, *, duration: float = 6.0, ra
     ``design_at`` (a parameter file, e.g. the result of :func:`identify_shipped`; default the
     shipped truth), ``robotau record --excitation`` of the shipped truth with a sampled-data
     PID at the sample rate (noise seed ``seed``), ``robotau identify`` of that recording from
-    the design point (with its default window start: 8 starts within ×3 fitted to the first
-    0.5 s, combined per drive) (the drive's controller replayed on
-    the recorded encoders). Writes ``experiment.csv/.json/.png``, ``experiment_recording.csv/.json``,
+    the design point with its defaults (for such a recording the window start: 8 starts within
+    ×3 fitted to the first 0.5 s, combined per drive; the drive's controller replayed on the
+    recorded encoders). Writes ``experiment.csv/.json/.png``, ``experiment_recording.csv/.json``,
     ``experiment_result.json`` and ``experiment_identify.png``; returns the predicted and the
     achieved relative σ per group."""
     from .experiment import TARGET_REL_STD, save_experiment

@@ -234,7 +234,7 @@ class _Design:
 def predicted_spread(p: Params, opts: DesignOptions, experiment: Experiment) -> np.ndarray | None:
     """The relative σ of every group that ``identify`` will report for ``experiment`` recorded
     at ``p``: for a controller that runs once per sample, whose encoders' quantization inside
-    the loop widens the scatter beyond the Cramér–Rao bound, the spread of ``opts.repeats``
+    the loop moves the scatter away from the Cramér–Rao bound, the spread of ``opts.repeats``
     simulated repeats (:mod:`identification.repeats`) of one recording of it made by the
     recorder at ``p`` (noise seed ``opts.seed``), linearised at ``p``, exactly as ``identify``
     computes σ at its estimate. None for other controllers (the bound is then the prediction)
@@ -343,4 +343,4 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
             "n_sub": d.n_sub, "wall_s": time.perf_counter() - t0, "options": opts}
 
 
-__all__ = ["DesignOptions", "design"]
+__all__ = ["DesignOptions", "design", "predicted_spread"]

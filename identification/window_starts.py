@@ -51,10 +51,10 @@ DRIVE_SIGNALS = {"b": ("theta_mb", "theta", "u_b"),
 
 
 def resolves_belt_modes(rec, modes_hz) -> bool:
-    """Whether a recording sampled at ``rec``'s rate sees every oscillatory mode ``modes_hz`` of
-    the closed loop (the belts' among them: their Nyquist frequency is above the highest) and is
-    long enough for a window of :data:`WINDOW_S` to be a small part of it: the recordings whose
-    fit is multimodal in the belts, and for which :func:`window_start` is the default."""
+    """Whether ``rec`` sees every oscillatory mode ``modes_hz`` of the closed loop, the belts'
+    among them (its Nyquist frequency above the highest), and lasts long enough (8 windows of
+    :data:`WINDOW_S`) for the window to be a small part of it: the recordings whose fit is
+    multimodal in the belts, and for which :func:`window_start` is the default."""
     nyquist = 0.5 / float(np.median(np.diff(rec.t)))
     return bool(modes_hz) and max(modes_hz) < nyquist and rec.duration >= 8 * WINDOW_S
 
