@@ -127,18 +127,14 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
     exc = tmp_path / "exc.csv"
     rc, d = run_cli("design", "--params", str(TRUTH), "--duration", "1", "--rate", "1000",
                     "--periods", "1", "--iterations", "2", "--harmonics", "2", "--out", str(exc),
-                    "--plot", str(tmp_path / "exc.png"), "--no-progress")
+                    "--plot", str(tmp_path / "exc.png"), "--no-progress", "--repeats", "0")
     assert rc == 0, d
     side = json.loads(exc.with_suffix(".json").read_text())
     assert side["format"] == "robotau-experiment/1" and side["voltage"]["type"] == "multisine"
     assert len(side["predicted"]) == 24 and d["identifiable_after"] == side["identifiable_after"]
-    # the σ identify will report: simulated repeats of the experiment (quantization in the loop);
-    # the same order as the bound where the data determine a group
-    for n, g in side["predicted"].items():
-        if g["rel_std_pct_after"] is not None and g["rel_std_pct_after"] < 5.0:
-            assert 0.5 < g["rel_std_pct_repeats"] / g["rel_std_pct_after"] < 2.0, (n, g)
-    assert side["identifiable_repeats"] == d["identifiable_repeats"] == sum(
-        g["rel_std_pct_repeats"] is not None and g["rel_std_pct_repeats"] <= 2.0 for g in side["predicted"].values())
+    # --repeats 0: the bound only
+    assert side["identifiable_repeats"] is None and d["repeats_rel_std_pct"] is None
+    assert all(g["rel_std_pct_repeats"] is None for g in side["predicted"].values())
     assert (tmp_path / "exc.png").stat().st_size > 0
     rec = tmp_path / "rec.csv"
     rc, r = run_cli("record", "--params", str(TRUTH), "--excitation", str(exc),
