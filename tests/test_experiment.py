@@ -272,3 +272,16 @@ def test_simulated_repeats_scatter_like_recordings_of_the_same_experiment(tmp_pa
     # the model's encoders in the replay's controller: no quantization inside its loop to repeat
     with pytest.raises(ValueError, match="recorded encoders"):
         simulated_repeats(Problem(recs[0], p, groups, measured_feedback=False), np.zeros(3), J)
+
+
+def test_the_design_predicts_the_repeats_spread_only_for_a_controller_on_the_recorded_encoders():
+    """Only a controller that runs once per sample is replayed on the recorded encoders, with its
+    quantization inside the loop to repeat; for the others (continuous, several cycles per
+    sample) and with ``repeats=0`` the bound is the prediction."""
+    from identification.optimal_design import DesignOptions, predicted_spread
+    from robotau_jax.params import load_params
+
+    p = load_params(TRUTH)
+    assert predicted_spread(p, DesignOptions(controller_period=None), None) is None
+    assert predicted_spread(p, DesignOptions(repeats=0), None) is None
+    assert predicted_spread(p, DesignOptions(sample_rate=1000.0, controller_period=2.5e-4), None) is None
