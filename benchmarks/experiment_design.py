@@ -38,7 +38,8 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from identification.experiment import TARGET_REL_STD, crb, save_experiment  # noqa: E402
-from identification.optimal_design import DesignOptions, _Design, design, predicted_spread  # noqa: E402
+from identification.optimal_design import (DesignOptions, _Design, design, predicted_spread,  # noqa: E402
+                                            recording_options)
 from identification.identify import identify  # noqa: E402
 from identification.parametrization import BASE_GROUPS_UNKNOWN  # noqa: E402
 from identification.recording import save_recording  # noqa: E402
@@ -65,10 +66,7 @@ def start_from(p, seed: int):
 
 
 def record(p, exp, opts: DesignOptions, seed: int, path: Path):
-    ro = RecordOptions(duration=opts.duration, sample_rate=opts.sample_rate,
-                       controller_period=opts.controller_period, excitation=exp,
-                       motor_counts_per_rev=opts.record.motor_counts_per_rev)
-    cols, meta = synthesize(p, seed=seed, opts=ro)
+    cols, meta = synthesize(p, seed=seed, opts=recording_options(opts, exp))
     save_recording(path, cols, meta)
     return path
 

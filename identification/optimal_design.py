@@ -231,6 +231,13 @@ class _Design:
                 "peak_voltage_fraction": (np.max(np.abs(y[:, 6:9]), axis=0) / self.umax).tolist()}
 
 
+def recording_options(opts: DesignOptions, experiment: Experiment) -> RecordOptions:
+    """The recorder's options for ``experiment`` as designed under ``opts``: its duration, sample
+    rate and controller period, the sensors and gains of ``opts.record``."""
+    return dataclasses.replace(opts.record, duration=opts.duration, sample_rate=opts.sample_rate,
+                               controller_period=opts.controller_period, excitation=experiment)
+
+
 def predicted_spread(p: Params, opts: DesignOptions, experiment: Experiment) -> np.ndarray | None:
     """The relative σ of every group that ``identify`` will report for ``experiment`` recorded
     at ``p``: for a controller that runs once per sample, whose encoders' quantization inside
@@ -246,8 +253,7 @@ def predicted_spread(p: Params, opts: DesignOptions, experiment: Experiment) -> 
     if not opts.repeats or opts.controller_period is None or controller_cycles(
             1.0 / opts.sample_rate, opts.controller_period) != 1:
         return None
-    ro = dataclasses.replace(opts.record, duration=opts.duration, sample_rate=opts.sample_rate,
-                             controller_period=opts.controller_period, excitation=experiment)
+    ro = recording_options(opts, experiment)
     with tempfile.TemporaryDirectory(prefix="robotau-design-") as tmp:
         path = Path(tmp) / "predicted.csv"
         save_recording(path, *synthesize(p, seed=opts.seed, opts=ro))
@@ -343,4 +349,4 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
             "n_sub": d.n_sub, "wall_s": time.perf_counter() - t0, "options": opts}
 
 
-__all__ = ["DesignOptions", "design", "predicted_spread"]
+__all__ = ["DesignOptions", "design", "predicted_spread", "recording_options"]

@@ -55,8 +55,7 @@ def resolves_belt_modes(rec, modes_hz) -> bool:
     among them (its Nyquist frequency above the highest), and lasts long enough (8 windows of
     :data:`WINDOW_S`) for the window to be a small part of it: the recordings whose fit is
     multimodal in the belts, and for which :func:`window_start` is the default."""
-    nyquist = 0.5 / float(np.median(np.diff(rec.t)))
-    return bool(modes_hz) and max(modes_hz) < nyquist and rec.duration >= 8 * WINDOW_S
+    return bool(modes_hz) and max(modes_hz) < 0.5 * rec.sample_rate and rec.duration >= 8 * WINDOW_S
 
 
 def head(rec, seconds: float):

@@ -111,9 +111,9 @@ def test_window_start_is_the_default_where_the_recording_resolves_the_belt_modes
     modes = oscillatory_modes_hz(Lagrange(), p, loop_setup(rec, p))
     assert 100.0 < max(modes) < 500.0, modes                   # the belts: between the two Nyquists
     assert not resolves_belt_modes(rec, modes)
-    fast = SimpleNamespace(t=np.arange(6001) * 1e-3, duration=6.0)
+    fast = SimpleNamespace(sample_rate=1000.0, duration=6.0)
     assert resolves_belt_modes(fast, modes)
-    assert not resolves_belt_modes(SimpleNamespace(t=np.arange(1001) * 1e-3, duration=1.0), modes)
+    assert not resolves_belt_modes(SimpleNamespace(sample_rate=1000.0, duration=1.0), modes)
 
     prob = SimpleNamespace(model=Lagrange())
     assert _start_defaults(rec, prob, p, "auto", None, None, "lm") == (None, 4, 1.5)
