@@ -53,6 +53,9 @@ LAMBDA_RANGE = (1e-15, 1e12)
 RHO_GOOD = 0.75        # a velocity step the Gauss–Newton model predicts this well is taken as it is
 ACCEL_MAX = 0.75       # largest 2‖a‖/‖v‖ of a step that is taken
 TRIES = 4              # damped steps tried per Jacobian before the iteration gives up
+# curvature, relative to the largest, below which a direction does not count in the decrement:
+# the weakest directions that matter are 1e-10 of the largest (groups' σ five decades apart)
+DECREMENT_FLOOR = 1e-13
 
 
 class LMState(NamedTuple):
@@ -77,12 +80,18 @@ def decrement(g, H):
     step predicts, i.e. ``½ δᵀHδ`` with ``δ`` the step to the minimum of the local quadratic
     model. Divided by ``σ̂²`` it is half the squared Mahalanobis distance (in the metric of
     the covariance ``σ̂²H⁻¹``) between ``z`` and that minimum, so that a decrement below
-    ``c·σ̂²`` puts every parameter within ``√(2c)`` standard deviations of it. Directions
-    with no curvature (pseudo-inverse) do not count."""
-    w, V = jnp.linalg.eigh(H)
-    tol = jnp.finfo(H.dtype).eps * H.shape[0] * jnp.maximum(jnp.max(w), 0.0)
-    proj = V.T @ g
-    return 0.5 * jnp.sum(jnp.where(w > tol, proj ** 2 / jnp.where(w > tol, w, 1.0), 0.0))
+    ``c·σ̂²`` puts every parameter within ``√(2c)`` standard deviations of it.
+
+    Computed as ``½ gᵀ(H + s·I)⁻¹g`` with ``s`` = :data:`DECREMENT_FLOOR` × max diag H (a
+    Cholesky solve): directions with no curvature do not count (``g = Jᵀr`` has no component
+    there), those with curvature above ``s`` count in full. (An eigendecomposition would give
+    the pseudo-inverse exactly, but JAX's CPU ``eigh`` hangs when two threads run it at once,
+    and the starts of a batch run on parallel threads: :mod:`identification.parallel`.)
+    Infinite where the factorisation fails."""
+    s = DECREMENT_FLOOR * jnp.max(jnp.diag(H))
+    cho = jax.scipy.linalg.cho_factor(H + s * jnp.eye(H.shape[0], dtype=H.dtype))
+    d = 0.5 * g @ jax.scipy.linalg.cho_solve(cho, g)
+    return jnp.where(jnp.isfinite(d), d, jnp.inf)
 
 
 def residual_and_jacobian(fn, z, args):
@@ -156,4 +165,4 @@ def step(fn, z, state: LMState, args, tries=TRIES):
     return jnp.where(ok, z + delta, z), new, ok, r_next, r, J
 
 
-__all__ = ["LMState", "decrement", "init", "residual_and_jacobian", "step"]
+__all__ = ["DECREMENT_FLOOR", "LMState", "decrement", "init", "residual_and_jacobian", "step"]

@@ -34,10 +34,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .recording import LINK_COLS, MOTOR_COLS, U_COLS
+from .parallel import run_all
 from .replay import closed_loop_fixed, encoder_reading
 
 N_REPEATS = 64
-BATCH = 8            # repeats vmapped together: small loops run faster batched than one by one
+BATCH = 8            # repeats vmapped together (small loops run faster batched than one by one);
+                     # the batches run side by side (identification.parallel)
 # the bias is removed along the directions the data determine to this relative σ (log units)
 # or better: there the linearised δ_s describe the estimator; beyond it they are noise
 BIAS_DIRECTIONS_STD = 0.1
@@ -80,13 +82,11 @@ def simulated_repeats(prob, z: np.ndarray, J: np.ndarray, *, n: int = N_REPEATS,
     m = -(-n // BATCH) * BATCH
     offsets = jnp.asarray(np.random.default_rng([seed, 11]).uniform(size=(m, 6)))
     keys = jax.random.split(jax.random.PRNGKey(seed), m)
-    deltas = []
-    for s in range(0, m, BATCH):
-        r, ok = residual(p, free, offsets[s:s + BATCH], keys[s:s + BATCH])
-        if not bool(np.all(ok)):
-            raise RuntimeError("simulated repeats: the closed loop fails at the estimate")
-        deltas.append(-(np.asarray(r) @ pinv.T))
-    d = np.concatenate(deltas)[:n]
+    out = run_all(lambda s: residual(p, free, offsets[s:s + BATCH], keys[s:s + BATCH]),
+                  range(0, m, BATCH))
+    if not all(bool(np.all(ok)) for _, ok in out):
+        raise RuntimeError("simulated repeats: the closed loop fails at the estimate")
+    d = np.concatenate([-(np.asarray(r) @ pinv.T) for r, _ in out])[:n]
     return {"bias": d.mean(axis=0), "cov": np.cov(d, rowvar=False), "n": n}
 
 

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import lm
+from . import lm, parallel
 from .io import DataError, load_checkpoint, save_checkpoint
 from .progress import log, progress_bar
 
@@ -160,7 +160,7 @@ def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, opti
 def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, checkpoint: Path | None, resume: bool, progress: bool,
          callback: Callable | None, fingerprint: str, prior_center: np.ndarray | None = None,
          prior_sigma: float | None = None, residual_args=None, ftol: float | None = None,
-         xtol: float | None = None, damping0: float | None = None) -> dict:
+         xtol: float | None = None, damping0: float | None = None, part: int | None = None) -> dict:
     """Run every start in lockstep (vmapped) until each has converged or ``max_iter``; the
     prior on start i is centred at ``prior_center[i]``. With ``checkpoint``, the complete solver
     state of every start is saved after every iteration; ``resume`` continues from it exactly
@@ -174,7 +174,9 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
     e.g. where a fit of the same problem on part of the recording ended (``run["damping"]``):
     the damping is relative to the largest curvature, and each taken step lowers it by at most
     3×, so a fit whose curvatures span ten decades would otherwise spend its first dozen
-    iterations only shrinking it."""
+    iterations only shrinking it. ``part``: the starts computed together, in parts run side by
+    side (:mod:`identification.parallel`; default: the batch split evenly over the cores);
+    several runs on one problem with one ``part`` compile once."""
     n, P = Z0.shape
     prior_sigma = PRIOR_SIGMA if prior_sigma is None else prior_sigma
     C = jnp.zeros((n, P)) if prior_center is None else jnp.asarray(prior_center)
@@ -191,7 +193,15 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
         r0 = [np.asarray(problem.primal_residual(z, args=residual_args) if with_args
                          else problem.primal_residual(z)) for z in Z0]
         scale = jnp.asarray([1.0 / max(float(np.linalg.norm(r)), 1e-300) for r in r0])
-    init_v, step_v = compiled_solver(problem, optimizer, lr, w_prior, with_args, starts=n)
+    # compiled for a part of the batch: the parts run side by side (identification.parallel)
+    part = parallel.parts(n, part)[1]
+    init_p, step_p = compiled_solver(problem, optimizer, lr, w_prior, with_args, starts=part)
+
+    def init_v(Z, args):
+        return parallel.batched(init_p, (Z, args), (), n, part)
+
+    def step_v(Z, state, args, tries):
+        return parallel.batched(step_p, (Z, state, args), (tries,), n, part)
     args = (C, scale)
     if with_args:
         args += (jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)),

@@ -31,7 +31,7 @@ import math
 
 import numpy as np
 
-from . import solve
+from . import parallel, solve
 
 SHARES = (0.35, 0.5, 0.65)     # motor side's share of motor + intermediate-shaft inertia
 KT1_FACTORS = (0.5, 2.0)       # first belt's stiffness, relative to the combination's
@@ -122,11 +122,12 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
     the problem, each start's prior centred on itself), combine them per drive, fit the
     redistributed combinations too and combine all: ``(z, report)``."""
     win = problem_at(head(rec, window_s))
+    part = parallel.parts(Z0.shape[0])[1]       # both batches through one compiled function
 
     def fit(Z):
         run = solve.run(win, Z, optimizer="lm", max_iter=min(max_iter, WINDOW_MAX_ITER), lr=0.0, checkpoint=None,
                         resume=False, progress=progress, callback=None, fingerprint="",
-                        prior_center=Z)
+                        prior_center=Z, part=part)
         r = run["final"]["r"][:, :win.m] / run["scale"][:, None]
         return run["Z"], r, 0.5 * np.sum(r ** 2, axis=1)
 

@@ -1,0 +1,84 @@
+r"""Independent computations on the machine's cores.
+
+XLA on a CPU runs one computation on one core: the simulations of a batch of starts, vmapped
+into one computation, run one after the other on that core, however many the machine has.
+JAX releases the interpreter lock while a computation runs, so the parts of a batch
+dispatched from as many threads run side by side. On an accelerator a vmapped batch is
+already parallel, and there the batch is computed as one.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+import jax.numpy as jnp
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def workers() -> int:
+    """The number of parts a batch is split into: the cores this process may use on a CPU
+    backend, 1 on an accelerator."""
+    if jax.default_backend() != "cpu":
+        return 1
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:                     # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def run_all(fn: Callable, items: Sequence) -> list:
+    """``[fn(x) for x in items]``, each on its own thread (at most :func:`workers` at a time),
+    every result computed (``block_until_ready``) before it is returned."""
+    k = min(workers(), len(items))
+    if k <= 1:
+        return [jax.block_until_ready(fn(x)) for x in items]
+    global _POOL
+    if _POOL is None or _POOL._max_workers < k:
+        _POOL = ThreadPoolExecutor(max_workers=k, thread_name_prefix="robotau")
+    futures = [_POOL.submit(lambda x=x: jax.block_until_ready(fn(x))) for x in items]
+    return [f.result() for f in futures]
+
+
+def parts(n: int, size: int | None = None) -> tuple[int, int]:
+    """``(k, b)``: a batch of ``n`` split into ``k`` parts of ``b`` (the last padded): one
+    part per core, or parts of ``size`` (several batches on one problem then run through one
+    compiled function)."""
+    if size is not None:
+        return -(-n // size), size
+    k = max(1, min(workers(), n))
+    return k, -(-n // k)
+
+
+def split(tree, k: int, b: int) -> list:
+    """The leading axis of every array of ``tree`` cut into ``k`` parts of ``b`` rows, the
+    last part padded with copies of the last row (so that every part has one shape, and one
+    compiled function serves them all)."""
+    def pad(x):
+        x = jnp.asarray(x)
+        extra = k * b - x.shape[0]
+        return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)]) if extra > 0 else x
+    padded = jax.tree_util.tree_map(pad, tree)
+    return [jax.tree_util.tree_map(lambda x, i=i: x[i * b:(i + 1) * b], padded) for i in range(k)]
+
+
+def join(results: list, n: int):
+    """The parts' results put back together: every array concatenated along its leading
+    axis and cut to ``n`` rows (the padding dropped)."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *results)
+
+
+def batched(fn: Callable, batch, shared: tuple, n: int, size: int | None = None):
+    """``fn(*batch, *shared)`` for a ``batch`` (a tuple of pytrees whose arrays share a leading
+    axis of ``n``), the batch's parts (:func:`parts`) computed side by side; ``fn`` has to work
+    on a part of the batch as on the whole (a vmapped function)."""
+    k, b = parts(n, size)
+    if k == 1:
+        return fn(*batch, *shared)
+    return join(run_all(lambda part: fn(*part, *shared), split(batch, k, b)), n)
+
+
+__all__ = ["batched", "join", "parts", "run_all", "split", "workers"]
