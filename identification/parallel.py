@@ -16,7 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 import jax
 import jax.numpy as jnp
 
-_POOL: ThreadPoolExecutor | None = None
+_POOLS: dict[int, ThreadPoolExecutor] = {}     # by their number of threads
 
 
 def workers() -> int:
@@ -36,10 +36,9 @@ def run_all(fn: Callable, items: Sequence) -> list:
     k = min(workers(), len(items))
     if k <= 1:
         return [jax.block_until_ready(fn(x)) for x in items]
-    global _POOL
-    if _POOL is None or _POOL._max_workers < k:
-        _POOL = ThreadPoolExecutor(max_workers=k, thread_name_prefix="robotau")
-    futures = [_POOL.submit(lambda x=x: jax.block_until_ready(fn(x))) for x in items]
+    if k not in _POOLS:
+        _POOLS[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="robotau")
+    futures = [_POOLS[k].submit(lambda x=x: jax.block_until_ready(fn(x))) for x in items]
     return [f.result() for f in futures]
 
 

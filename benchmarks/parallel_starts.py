@@ -1,0 +1,115 @@
+"""A batch of starts as one computation on one thread against split over every core
+(:mod:`identification.parallel`), on the shipped recording and on a 30 s, 1 kHz recording of a
+designed experiment with a sampled PID (its simulated repeats too).
+
+    python benchmarks/parallel_starts.py [--json-out benchmarks/parallel_starts.json]
+
+Every timing is taken after the compilation of the function it times; the two ways give the
+same iterates (``max_difference``, log units).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from identification import parallel, solve  # noqa: E402
+from identification.identify import Problem  # noqa: E402
+from identification.optimal_design import DesignOptions, design, recording_options  # noqa: E402
+from identification.parametrization import parse_estimate, start_points  # noqa: E402
+from identification.recording import load_recording, save_recording  # noqa: E402
+from identification.repeats import simulated_repeats  # noqa: E402
+from identification.synthesis import synthesize  # noqa: E402
+from identification.window_starts import head  # noqa: E402
+from robotau_jax.params import load_params  # noqa: E402
+
+REC = ROOT / "data" / "robotau_synthetic_01.csv"
+TRUTH = ROOT / "data" / "robotau_synthetic_01_true_params.json"
+
+
+def with_workers(k: int, fn):
+    """``fn()`` with batches split in ``k`` parts."""
+    saved = parallel.workers
+    parallel.workers = lambda: k
+    try:
+        return fn()
+    finally:
+        parallel.workers = saved
+
+
+def starts(prob: Problem, n: int, iterations: int, cores: int) -> dict:
+    """``n`` starts within ×1.5, ``iterations`` LM iterations, one thread against every core."""
+    Z0 = start_points(prob.P, n, 1.5, 0)
+    kw = dict(optimizer="lm", lr=0.0, checkpoint=None, resume=False, progress=False,
+              callback=None, fingerprint="", ftol=0.0, xtol=0.0)
+    out, runs = {"starts": n, "iterations": iterations, "samples": prob.rec.n}, {}
+    for label, k in (("one_thread_s", 1), ("every_core_s", cores)):
+        with_workers(k, lambda: solve.run(prob, Z0, max_iter=1, **kw))       # compiles
+        t = time.perf_counter()
+        runs[label] = with_workers(k, lambda: solve.run(prob, Z0, max_iter=iterations, **kw))
+        out[label] = time.perf_counter() - t
+    out["ratio"] = out["one_thread_s"] / out["every_core_s"]
+    out["max_difference"] = float(np.max(np.abs(runs["one_thread_s"]["Z"] - runs["every_core_s"]["Z"])))
+    return out
+
+
+def repeats(prob: Problem, n: int, cores: int) -> dict:
+    z = np.zeros(prob.P)
+    J = prob.jacobian(z)
+    out = {"repeats": n, "samples": prob.rec.n}
+    res = {}
+    for label, k in (("one_thread_s", 1), ("every_core_s", cores)):
+        with_workers(k, lambda: simulated_repeats(prob, z, J, n=8))           # compiles
+        t = time.perf_counter()
+        res[label] = with_workers(k, lambda: simulated_repeats(prob, z, J, n=n))
+        out[label] = time.perf_counter() - t
+    out["ratio"] = out["one_thread_s"] / out["every_core_s"]
+    out["max_difference"] = float(np.max(np.abs(res["one_thread_s"]["cov"] - res["every_core_s"]["cov"])))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "parallel_starts.json"))
+    a = ap.parse_args(argv)
+    cores = parallel.workers()
+    res: dict = {"command": "python benchmarks/parallel_starts.py " + " ".join(argv or sys.argv[1:]),
+                 "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+                 "cores_used": cores}
+    truth = load_params(TRUTH)
+    groups = parse_estimate("unknown")
+    res["shipped_recording"] = starts(Problem(load_recording(REC), truth, groups), 4, 10, cores)
+    print("shipped recording, 4 starts:", res["shipped_recording"], flush=True)
+    # a designed experiment (a short design: its recording is what matters here)
+    opts = DesignOptions(duration=30.0, sample_rate=1000.0, controller_period=1e-3, periods=15,
+                         iterations=2, repeats=0)
+    exp = design(truth, opts, progress=False)["experiment"]
+    tmp = Path(tempfile.mkdtemp(prefix="robotau-parallel-"))
+    cols, meta = synthesize(truth, seed=1, opts=recording_options(opts, exp))
+    save_recording(tmp / "rec.csv", cols, meta)
+    rec = load_recording(tmp / "rec.csv")
+    res["window_1khz"] = starts(Problem(head(rec, 0.5), truth, groups), 8, 10, cores)
+    print("0.5 s window of the 1 kHz recording, 8 starts:", res["window_1khz"], flush=True)
+    res["repeats_1khz"] = repeats(Problem(rec, truth, groups), 32, cores)
+    print("simulated repeats of the 1 kHz recording:", res["repeats_1khz"], flush=True)
+    Path(a.json_out).write_text(json.dumps(res, indent=1) + "\n")
+    print(f"wrote {a.json_out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
