@@ -5,7 +5,9 @@ designed experiment with a sampled PID (its simulated repeats too).
     python benchmarks/parallel_starts.py [--json-out benchmarks/parallel_starts.json]
 
 Every timing is taken after the compilation of the function it times; the two ways give the
-same iterates (``max_difference``, log units).
+same iterates (``max_difference``, log units). Also: whether a jitted ``jnp.linalg.eigh`` of a
+Gauss–Newton matrix, run by two threads at once, finishes (in a subprocess, with a time limit;
+the reason :func:`identification.lm.decrement` uses a Cholesky solve).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -82,6 +85,36 @@ def repeats(prob: Problem, n: int, cores: int) -> dict:
     return out
 
 
+EIGH_ON_TWO_THREADS = """
+import jax, jax.numpy as jnp, numpy as np
+from concurrent.futures import ThreadPoolExecutor
+jax.config.update("jax_enable_x64", True)
+A = jnp.asarray(np.random.default_rng(0).normal(size=(3000, 24)))
+from identification import lm
+H = lambda z: (A * z).T @ (A * z)
+f = jax.jit(jax.vmap(lambda z: {op}))
+Z = jnp.ones((4, 24))
+jax.block_until_ready(f(Z))
+with ThreadPoolExecutor(2) as ex:
+    [x.result() for x in [ex.submit(lambda: [jax.block_until_ready(f(Z)) for _ in range(20)])
+                          for _ in range(2)]]
+"""
+
+
+def eigh_on_two_threads(limit_s: float = 60.0) -> dict:
+    """Run :data:`EIGH_ON_TWO_THREADS` in a subprocess with ``jnp.linalg.eigh`` and, for
+    comparison, with :func:`identification.lm.decrement`: did each finish within ``limit_s``?"""
+    out = {"limit_s": limit_s, "jax": jax.__version__}
+    for name, op in (("eigh", "jnp.linalg.eigh(H(z))[0]"), ("lm.decrement", "lm.decrement(jnp.ones(24), H(z))")):
+        try:
+            subprocess.run([sys.executable, "-c", EIGH_ON_TWO_THREADS.replace("{op}", op)],
+                           timeout=limit_s, check=True, capture_output=True, cwd=ROOT)
+            out[name] = "finished"
+        except subprocess.TimeoutExpired:
+            out[name] = f"still running after {limit_s:g} s"
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "parallel_starts.json"))
@@ -106,6 +139,8 @@ def main(argv=None) -> int:
     print("0.5 s window of the 1 kHz recording, 8 starts:", res["window_1khz"], flush=True)
     res["repeats_1khz"] = repeats(Problem(rec, truth, groups), 32, cores)
     print("simulated repeats of the 1 kHz recording:", res["repeats_1khz"], flush=True)
+    res["eigh_on_two_threads"] = eigh_on_two_threads()
+    print("jitted eigh on two threads at once:", res["eigh_on_two_threads"], flush=True)
     Path(a.json_out).write_text(json.dumps(res, indent=1) + "\n")
     print(f"wrote {a.json_out}")
     return 0

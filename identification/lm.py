@@ -86,7 +86,8 @@ def decrement(g, H):
     Cholesky solve): directions with no curvature do not count (``g = Jᵀr`` has no component
     there), those with curvature above ``s`` count in full. (An eigendecomposition would give
     the pseudo-inverse exactly, but JAX's CPU ``eigh`` hangs when two threads run it at once,
-    and the starts of a batch run on parallel threads: :mod:`identification.parallel`.)
+    ``benchmarks/parallel_starts.py``, and the starts of a batch run on parallel threads:
+    :mod:`identification.parallel`.)
     Infinite where the factorisation fails."""
     s = DECREMENT_FLOOR * jnp.max(jnp.diag(H))
     cho = jax.scipy.linalg.cho_factor(H + s * jnp.eye(H.shape[0], dtype=H.dtype))

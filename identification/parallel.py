@@ -75,7 +75,7 @@ def batched(fn: Callable, batch, shared: tuple, n: int, size: int | None = None)
     axis of ``n``), the batch's parts (:func:`parts`) computed side by side; ``fn`` has to work
     on a part of the batch as on the whole (a vmapped function)."""
     k, b = parts(n, size)
-    if k == 1:
+    if k == 1 and b == n:
         return fn(*batch, *shared)
     return join(run_all(lambda part: fn(*part, *shared), split(batch, k, b)), n)
 

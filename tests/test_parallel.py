@@ -24,6 +24,9 @@ def test_a_batch_in_parts_equals_the_batch_at_once(monkeypatch):
         for a, b in zip(jax.tree_util.tree_leaves(parts), jax.tree_util.tree_leaves(whole)):
             assert a.shape == b.shape
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-15)
+        # parts of a given size: a batch smaller than one part is padded to it too
+        sized = parallel.batched(f, (z, c), (jnp.asarray(0.5),), n, size=4)
+        np.testing.assert_allclose(np.asarray(sized[0]), np.asarray(whole[0]), rtol=1e-15)
     # an odd batch is padded to equal parts (one compiled shape), the padding dropped
     k, b = parallel.parts(5)
     assert (k, b) == (2, 3)
