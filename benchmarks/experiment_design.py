@@ -136,7 +136,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--periods", type=int, default=15)
-    ap.add_argument("--iterations", type=int, default=40)
+    ap.add_argument("--iterations", type=int, default=120)
     ap.add_argument("--truths", type=int, default=2)
     ap.add_argument("--motor-counts", type=int, default=8192, help="motor encoder counts per revolution")
     ap.add_argument("--highpass", type=float, default=None, help="design for and identify with --highpass HZ")

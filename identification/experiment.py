@@ -19,7 +19,7 @@ from .synthesis import FourierTrajectory
 
 EXPERIMENT_FORMAT = "robotau-experiment/1"
 TARGET_REL_STD = 0.02
-N_LINES = 20               # multisine lines per joint, log-spaced up to 0.4 × the sample rate
+N_LINES = 60               # multisine lines per joint, log-spaced up to 0.4 × the sample rate
 
 
 def multisine(freqs, phases, amplitudes, t):

@@ -80,7 +80,7 @@ class DesignOptions:
     controller_period: float | None = 1e-3        # None: a continuous PID
     periods: int = 3
     n_harmonics: int = 10
-    iterations: int = 40
+    iterations: int = 120
     learning_rate: float = 0.08
     margin: float = 0.05                          # of each joint's range, kept clear of its limits
     max_speed: tuple = (1.5, 0.4, 0.4)            # [rad/s, m/s, m/s]

@@ -87,9 +87,11 @@ def test_gradient_with_respect_to_the_initial_state_and_under_vmap():
 
     scales = jnp.array([0.7, 1.0, 1.6])
     batch = jax.vmap(lambda s: P.replace(KT2h=P.KT2h * s, c3v=P.c3v * s))(scales)
-    batched = jax.jit(jax.vmap(jax.grad(lambda p: loss(y0, p, None))))(batch)
+    grad_p = jax.grad(lambda p: loss(y0, p, None))
+    batched = jax.jit(jax.vmap(grad_p))(batch)
+    grad_one = jax.jit(grad_p)
     for k, s in enumerate(scales):
-        one = jax.jit(jax.grad(lambda p: loss(y0, p, None)))(P.replace(KT2h=P.KT2h * s, c3v=P.c3v * s))
+        one = grad_one(P.replace(KT2h=P.KT2h * s, c3v=P.c3v * s))
         for n in ("KT2h", "c3v", "Jp4h", "m2"):
             np.testing.assert_allclose(getattr(batched, n)[k], getattr(one, n), rtol=1e-9)
 

@@ -36,7 +36,7 @@ def register(subparsers, parent):
                    help="the experiment repeats its period this many times (default 15); the design "
                         "is optimised on one period")
     p.add_argument("--harmonics", type=O.count, default=10, help="Fourier harmonics per joint (default 10)")
-    p.add_argument("--iterations", type=O.count, default=40, help="Adam iterations (default 40)")
+    p.add_argument("--iterations", type=O.count, default=120, help="Adam iterations (default 120)")
     p.add_argument("--margin", type=O.nonnegative, default=0.05,
                    help="fraction of each joint's range kept clear of its limits (default 0.05)")
     p.add_argument("--max-speed", type=O.positive, nargs=3, default=(1.5, 0.4, 0.4),
