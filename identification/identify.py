@@ -54,7 +54,8 @@ from .repeats import BIAS_DIRECTIONS_STD, N_REPEATS, corrected, simulated_repeat
 from .replay import (SIM_ATOL, SIM_RTOL, closed_loop, closed_loop_fixed, loop_setup,
                      oscillatory_modes_hz, reads_recorded_encoders, substeps)
 from .statistics import covariance, highpass, identifiability, relative_errors
-from .window_starts import WINDOW_S, WINDOW_SPREAD, WINDOW_STARTS, resolves_belt_modes, window_start
+from .window_starts import (WINDOW_S, WINDOW_SPREAD, WINDOW_STARTS, drive_costs, resolves_belt_modes,
+                            window_start)
 
 
 class Problem:
@@ -207,8 +208,10 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         z, window = window_start(
             lambda r: Problem(r, p0, groups, model=model, rtol=sim_rtol, atol=sim_atol,
                               highpass_hz=highpass_hz, n_sub=coarse),
-            rec, Z0, window_s, max_iter=max_iter, progress=progress)
+            rec, Z0, window_s, max_iter=max_iter, progress=progress, spread=spread, seed=seed)
         log(f"window start: {window['samples']} samples; per drive from starts {window['chosen']}"
+            + "".join(f"; drives {', '.join(x['drives'])} above their noise: {x['starts']} more starts"
+                      for x in window["redrawn"])
             + (f"; then the first {window['refined_s']:.3g} s" if window["refined_s"] else ""))
         Z0 = z[None]
     polish = (coarse is not None and coarse < prob.n_sub and optimizer == "lm" and Z0.shape[0] == 1)
@@ -340,7 +343,10 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
         params[n] = {"value": v, "std": None, "initial": v, "fixed": True}
     done_at = run["done_at"]
     per_signal = np.sqrt(np.mean(np.asarray(r).reshape(-1, len(prob.signals)) ** 2, axis=0))
-    warnings = fit_warnings(math.sqrt(st["sigma2"]), dict(zip(prob.signals, per_signal)), final, best)
+    per_drive = {d: (math.sqrt(2 * c[0] / n), (c[0] - n / 2) / math.sqrt(n / 2)) for d, (c, n) in
+                 drive_costs(prob.groups, list(prob.signals), np.asarray(r).reshape(1, -1)).items()}
+    warnings = fit_warnings(math.sqrt(st["sigma2"]), dict(zip(prob.signals, per_signal)), final, best,
+                            per_drive)
     for w in warnings:
         log(f"warning: {w}")
     starts = [{"start": i, "initial_scale": [float(x) for x in np.exp(Z0[i])], "final_cost": _f(final[i]),
@@ -378,13 +384,19 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
 SIGMA_HAT_WARN = 1.5          # overall residual level, in units of the stated noise
 SIGMA_HAT_SIGNAL_WARN = 2.0   # one signal's
 WORSE_START = 2.0             # a start whose ½χ² ends this much above the best one's
+# One drive's ½χ² this many standard deviations √(n/2) above its n/2: on a recording of tens of
+# thousands of samples a σ̂ of 1.05 on one drive, far inside the levels above, is a wrong local
+# minimum of that drive's chain (at the true parameters the drives sit within a few)
+DRIVE_EXCESS_WARN = 10.0
 
 
-def fit_warnings(sigma_hat: float, per_signal: dict, final_costs, best: int) -> list[str]:
+def fit_warnings(sigma_hat: float, per_signal: dict, final_costs, best: int,
+                 per_drive: dict | None = None) -> list[str]:
     """What the fit's residuals say against it: a residual level above the noise the sidecar
     states (the model, or the sidecar's description of the controller and sensors, does not
-    explain the data: the σ reported are then too small and the estimates may be biased), and
-    starts that stopped in a worse minimum."""
+    explain the data: the σ reported are then too small and the estimates may be biased), one
+    drive's signals significantly above it (``per_drive``: ``{drive: (σ̂, standard deviations
+    above the noise)}``), and starts that stopped in a worse minimum."""
     out = []
     loud = {c: v for c, v in per_signal.items() if v > SIGMA_HAT_SIGNAL_WARN}
     if sigma_hat > SIGMA_HAT_WARN or loud:
@@ -393,6 +405,13 @@ def fit_warnings(sigma_hat: float, per_signal: dict, final_costs, best: int) -> 
                    f"states (per signal, worst: {worst}); the model or the sidecar's controller and "
                    "sensor description does not explain the data, so the standard deviations are "
                    "optimistic and the estimates may be biased")
+    else:
+        for d, (s, excess) in (per_drive or {}).items():
+            if excess > DRIVE_EXCESS_WARN:
+                out.append(f"drive {d}: its signals' sigma_hat = {s:.4g} is {excess:.0f} standard "
+                           "deviations above the noise the sidecar states: the fit probably sits in "
+                           "another local minimum of this drive's belts and inertias (try more "
+                           "--starts), or the model misses something on this drive")
     for i, c in enumerate(np.asarray(final_costs, float)):
         if i != best and c > final_costs[best] + WORSE_START:
             out.append(f"start {i} stopped at cost {c:.6g}, {c - final_costs[best]:.3g} above the best "

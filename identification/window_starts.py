@@ -17,11 +17,17 @@ starts that go wrong on different drives can be combined:
    these candidates are fitted to the window too: a two-mass chain has a mirror minimum (the
    shaft's inertia moved to the motor and the first belt softened to keep the resonance) that
    every start near it falls into, and which the redistributed starts leave;
-4. each drive's groups are chosen again among all window fits; on a recording much longer
-   than the window that combination is fitted to its first √(window·duration) seconds (a
-   few seconds, at a fraction of the whole recording's cost per iteration, where the window
-   left each drive's groups tens of their final σ away), and the whole recording is then
-   fitted from there, as one start.
+4. each drive's groups are chosen again among all window fits;
+5. a drive whose best window fit still leaves its signals above their noise (its half sum of
+   squares more than :data:`NOISE_SD_LIMIT` standard deviations above the ``n/2`` that noise
+   alone gives, n the drive's residuals) sits in another arrangement of its chain, which the
+   starts and redistributions all missed: the combination is fitted again with that drive's
+   groups drawn within the spread around its current values (:data:`EXTRA_STARTS` starts,
+   up to :data:`EXTRA_ROUNDS` rounds), and each drive chosen again (the choice only improves);
+6. on a recording much longer than the window that combination is fitted to its first
+   √(window·duration) seconds (a few seconds, at a fraction of the whole recording's cost per
+   iteration, where the window left each drive's groups tens of their final σ away), and the
+   whole recording is then fitted from there, as one start.
 """
 
 from __future__ import annotations
@@ -45,6 +51,15 @@ WINDOW_MAX_ITER = 40
 WINDOW_S = 0.5
 WINDOW_STARTS = 8
 WINDOW_SPREAD = 3.0
+# A chain's local minima lie along the motor/shaft inertia ratio, some tens of percent apart:
+# drawn around the drive's current values within ×3, about one start in four lands in the
+# basin the window's noise level says is right, so 16 starts miss it about once in a hundred
+EXTRA_STARTS = 16
+EXTRA_ROUNDS = 2
+# A window fit in the right basin leaves each drive's ½Σr² within a few standard deviations
+# √(n/2) of n/2 (the coarse integration adds ~1–3 of them); the drive's mirror minima sit
+# five and more above
+NOISE_SD_LIMIT = 4.0
 DRIVE_SIGNALS = {"b": ("theta_mb", "theta", "u_b"),
                  "h": ("theta_mh", "r", "u_h"),
                  "v": ("theta_mv", "z", "u_v")}
@@ -73,25 +88,52 @@ def drive_of(group) -> str | None:
     return ends.pop() if len(ends) == 1 and ends <= set(DRIVE_SIGNALS) else None
 
 
+def drive_costs(names_groups, signals, r: np.ndarray) -> dict:
+    """Each drive's ½Σr² over its own signals, ``{drive: ((K,) costs, n residuals)}``, from
+    noise-scaled residuals ``r`` (K, n·S, signals in the order ``signals``); drives with no
+    estimated group or no signal are left out."""
+    R = r.reshape(r.shape[0], -1, len(signals))
+    out = {}
+    for d, cols in DRIVE_SIGNALS.items():
+        present = [signals.index(c) for c in cols if c in signals]
+        if present and any(drive_of(g) == d for g in names_groups):
+            out[d] = (0.5 * np.sum(R[:, :, present] ** 2, axis=(1, 2)), R.shape[1] * len(present))
+    return out
+
+
 def combine(names_groups, signals, Z: np.ndarray, r: np.ndarray, costs: np.ndarray) -> tuple[np.ndarray, dict]:
     """The combined start from window fits ``Z`` (K, P) with noise-scaled residuals ``r``
     (K, n·S, signals in the order ``signals``) and total costs ``costs`` (K,): ``(z, chosen)``
     with ``chosen[drive]`` the start each drive's groups come from."""
-    K = Z.shape[0]
-    R = r.reshape(K, -1, len(signals))
     overall = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
     z = np.array(Z[overall], float)
     chosen = {"other": overall}
-    for d, cols in DRIVE_SIGNALS.items():
+    for d, (cost_d, _) in drive_costs(names_groups, signals, r).items():
         idx = [i for i, g in enumerate(names_groups) if drive_of(g) == d]
-        present = [signals.index(c) for c in cols if c in signals]
-        if not idx or not present:
-            continue
-        cost_d = np.sum(R[:, :, present] ** 2, axis=(1, 2))
         k = int(np.argmin(np.where(np.isfinite(cost_d), cost_d, np.inf)))
         z[idx] = Z[k][idx]
         chosen[d] = k
     return z, chosen
+
+
+def above_noise(names_groups, signals, r: np.ndarray, chosen: dict) -> dict:
+    """The drives whose chosen window fit leaves their signals above the noise: ``{drive:
+    standard deviations above n/2}`` for those more than :data:`NOISE_SD_LIMIT` above."""
+    out = {}
+    for d, (cost_d, n) in drive_costs(names_groups, signals, r).items():
+        excess = (cost_d[chosen[d]] - n / 2) / math.sqrt(n / 2)
+        if not excess <= NOISE_SD_LIMIT:
+            out[d] = float(excess)
+    return out
+
+
+def drive_starts(names_groups, z: np.ndarray, drives, spread: float, n: int, rng) -> np.ndarray:
+    """``n`` starts from ``z`` with the groups of each of ``drives`` drawn log-uniformly
+    within ×[1/spread, spread] of their values in ``z``, the other groups kept."""
+    idx = [i for i, g in enumerate(names_groups) if drive_of(g) in drives]
+    C = np.tile(np.asarray(z, float), (n, 1))
+    C[:, idx] += rng.uniform(-math.log(spread), math.log(spread), size=(n, len(idx)))
+    return C
 
 
 def redistributions(names, g0: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -117,10 +159,11 @@ def redistributions(names, g0: np.ndarray, z: np.ndarray) -> np.ndarray:
 
 
 def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: int,
-                 progress: bool) -> tuple[np.ndarray, dict]:
+                 progress: bool, spread: float = WINDOW_SPREAD, seed: int = 0) -> tuple[np.ndarray, dict]:
     """Fit the starts ``Z0`` to ``rec``'s first ``window_s`` seconds (``problem_at(rec)`` builds
     the problem, each start's prior centred on itself), combine them per drive, fit the
-    redistributed combinations too and combine all: ``(z, report)``."""
+    redistributed combinations too and combine all, then redraw (within ``spread``) the drives
+    still above their noise: ``(z, report)``."""
     win = problem_at(head(rec, window_s))
     part = parallel.parts(Z0.shape[0])[1]       # both batches through one compiled function
 
@@ -138,6 +181,17 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
         Zc, rc, cc = fit(C)
         Z, r, costs = np.concatenate([Z, Zc]), np.concatenate([r, rc]), np.concatenate([costs, cc])
     z, chosen = combine(win.groups, list(win.signals), Z, r, costs)
+    rng = np.random.default_rng(seed + 1)
+    rounds = []
+    for _ in range(EXTRA_ROUNDS):
+        loud = above_noise(win.groups, list(win.signals), r, chosen)
+        if not loud:
+            break
+        Zx, rx, cx = fit(drive_starts(win.groups, z, set(loud), spread, EXTRA_STARTS, rng))
+        Z, r, costs = np.concatenate([Z, Zx]), np.concatenate([r, rx]), np.concatenate([costs, cx])
+        z, chosen = combine(win.groups, list(win.signals), Z, r, costs)
+        rounds.append({"drives": loud, "starts": EXTRA_STARTS})
+    loud = above_noise(win.groups, list(win.signals), r, chosen)
     refined, its, damping = None, 0, None
     mid_s = math.sqrt(window_s * rec.duration)
     if mid_s <= rec.duration / 2:
@@ -149,9 +203,11 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
     return z, {"seconds": float(win.rec.duration), "samples": int(win.rec.n),
                "starts": int(Z0.shape[0]), "redistributed": int(len(C)),
                "costs": [float(c) for c in costs], "chosen": chosen,
+               "redrawn": rounds, "above_noise": loud,
                "refined_s": refined, "refine_iterations": its, "damping": damping}
 
 
-__all__ = ["DRIVE_SIGNALS", "KT1_FACTORS", "SHARES", "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD",
-           "WINDOW_STARTS", "combine", "drive_of", "head", "redistributions", "resolves_belt_modes",
+__all__ = ["DRIVE_SIGNALS", "EXTRA_ROUNDS", "EXTRA_STARTS", "KT1_FACTORS", "NOISE_SD_LIMIT", "SHARES",
+           "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD", "WINDOW_STARTS", "above_noise", "combine",
+           "drive_costs", "drive_of", "drive_starts", "head", "redistributions", "resolves_belt_modes",
            "window_start"]

@@ -51,6 +51,39 @@ def test_a_drive_without_its_signals_keeps_the_overall_best_start():
         assert z[i] == (1.0 if drive_of(g) == "h" else 0.0)
 
 
+def test_a_drive_above_its_noise_is_flagged_and_only_its_groups_redrawn():
+    from identification.window_starts import NOISE_SD_LIMIT, above_noise, drive_costs, drive_starts
+
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN] + [("m2",)]
+    rng = np.random.default_rng(0)
+    n, S = 2000, len(OUTPUTS)
+    r = rng.normal(size=(2, n, S))                              # noise alone: no drive flagged
+    h = [OUTPUTS.index(c) for c in DRIVE_SIGNALS["h"]]
+    r[1][:, h] *= 1.05                                          # drive h 5 % above its noise
+    costs = drive_costs(groups, list(OUTPUTS), r.reshape(2, -1))
+    assert set(costs) == {"b", "h", "v"} and all(m == 3 * n for _, m in costs.values())
+    np.testing.assert_allclose(costs["h"][0], 0.5 * np.sum(r[:, :, h] ** 2, axis=(1, 2)))
+    chosen = {"other": 0, "b": 0, "h": 0, "v": 0}
+    assert above_noise(groups, list(OUTPUTS), r.reshape(2, -1), chosen) == {}
+    loud = above_noise(groups, list(OUTPUTS), r.reshape(2, -1), dict(chosen, h=1))
+    assert list(loud) == ["h"] and loud["h"] > NOISE_SD_LIMIT
+    z = rng.normal(size=len(groups))
+    C = drive_starts(groups, z, {"h"}, 3.0, 16, rng)
+    moved = np.any(C != z, axis=0)
+    assert C.shape == (16, len(groups))
+    assert all(moved[i] == (drive_of(g) == "h") for i, g in enumerate(groups))
+    assert np.all(np.abs(C - z) <= np.log(3.0))
+
+
+def test_a_drive_far_above_its_noise_is_warned_about():
+    from identification.identify import DRIVE_EXCESS_WARN, fit_warnings
+
+    quiet = fit_warnings(1.01, {"r": 1.0}, [10.0], 0, {"b": (1.0, 0.5), "h": (1.001, 3.0)})
+    assert quiet == []
+    w = fit_warnings(1.02, {"r": 1.05}, [10.0], 0, {"b": (1.0, 0.5), "h": (1.054, 2 * DRIVE_EXCESS_WARN)})
+    assert len(w) == 1 and "drive h" in w[0] and "local minimum" in w[0]
+
+
 def test_head_keeps_the_first_seconds_and_a_consistent_sidecar():
     rec = load_recording(REC)
     w = head(rec, 0.5)
