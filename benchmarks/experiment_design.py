@@ -203,6 +203,8 @@ def main(argv=None) -> int:
         entry = {"truth_seed": 100 + k, "identify_wall_s": wall, "iterations": out["iterations"],
                  "converged": out["converged"], "sigma_hat": out["fit"]["sigma_hat"],
                  "warnings": out["warnings"], "uncertainty": out["uncertainty"],
+                 "window_redrawn": (out.get("window_start") or {}).get("redrawn"),
+                 "integration": out.get("integration"),
                  "within_2pct": ident, "n_within_2pct": len(ident),
                  "worst_error_pct": max(abs(rows[n]["error_pct"]) for n in ident) if ident else None,
                  "worst_error_sigma": max(abs(rows[n]["error_sigma"]) for n in ident) if ident else None,

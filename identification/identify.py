@@ -214,15 +214,64 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
                       for x in window["redrawn"])
             + (f"; then the first {window['refined_s']:.3g} s" if window["refined_s"] else ""))
         Z0 = z[None]
+        if coarse is not None:
+            # the steps the arm needs are the estimate's, not the guess's (×3 off, its fastest
+            # mode up to 3× off too)
+            p_w = prob.params(z)
+            coarse = substeps(prob.model, p_w, loop_setup(rec, p_w))
+            fine = substeps(prob.model, p_w, loop_setup(rec, p_w, measured_feedback=prob.measured_feedback))
+            if fine != prob.n_sub:
+                prob = Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=fine)
     polish = (coarse is not None and coarse < prob.n_sub and optimizer == "lm" and Z0.shape[0] == 1)
     main = Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=coarse) if polish else prob
     fp = main.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist(), window_s))
     run = solve.run(main, Z0, optimizer=optimizer, max_iter=max_iter, lr=lr,
                checkpoint=ck, resume=resume, progress=progress, callback=callback, fingerprint=fp,
                damping0=window["damping"] if window else None)
+    checks = []
+    stepped = coarse is not None and optimizer == "lm" and Z0.shape[0] == 1
+    if stepped:
+        # step doubling: the fit is only as good as its integration at the estimate; checked
+        # where the coarse steps ended (close to the minimum) so that the fine fit runs once,
+        # and again at the end
+        at = {prob.n_sub: prob}
+
+        def steps(n):
+            if n not in at:
+                at[n] = Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=n)
+            return at[n]
+
+        def check(n, z):
+            change = _cost(steps(2 * n), z) - _cost(steps(n), z)
+            checks.append({"substeps": n, "doubled_cost_change": change})
+            if abs(change) > STEP_CHECK_COST:
+                log(f"integration: {n} RK4 steps per sample change the cost by {change:.3g} against "
+                    f"{2 * n} at the estimate")
+            return abs(change) <= STEP_CHECK_COST
+
+        if polish:
+            n = prob.n_sub
+            while not check(n, run["Z"][0]) and len(checks) < STEP_CHECK_ROUNDS:
+                n *= 2
+            prob = steps(n)
     if polish:
         run = _polish(prob, run, max_iter=max_iter, progress=progress, callback=callback)
+    if stepped:
+        for _ in range(STEP_CHECK_ROUNDS):
+            if check(prob.n_sub, run["Z"][0]):
+                break
+            prob = steps(2 * prob.n_sub)
+            run = _polish(prob, run, max_iter=max_iter, progress=progress, callback=callback)
+        else:
+            check(prob.n_sub, run["Z"][0])
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start, repeats=repeats, seed=seed)
+    result["integration"] = {"method": "adaptive" if prob.adaptive else "rk4 fixed steps",
+                             "substeps_per_sample": prob.n_sub, "step_doubling": checks}
+    if checks and abs(checks[-1]["doubled_cost_change"]) > STEP_CHECK_COST:
+        result["warnings"].append(
+            f"integration: doubling the {prob.n_sub} RK4 steps per sample still changes the cost by "
+            f"{checks[-1]['doubled_cost_change']:.3g} at the estimate; the estimates may carry the "
+            "integration's error")
     result["window_start"] = window
     result["multistart"] = {"starts": int(n_starts), "spread": float(spread), "window_s": window_s}
     if not result["fit"]["simulation_ok"]:
@@ -259,6 +308,20 @@ def _start_defaults(rec, prob: Problem, nominal: Params, window_s, n_starts, spr
         return None, 4 if n_starts is None else n_starts, 1.5 if spread is None else spread
     return (window_s, WINDOW_STARTS if n_starts is None else n_starts,
             WINDOW_SPREAD if spread is None else spread)
+
+
+# The fixed-step replay's integration error at the estimate, measured by doubling the steps:
+# a change of the cost ½Σr² above this (in units of the noise, ½ per residual) refits with the
+# doubled steps. An integration error e (noise-scaled) moves the cost by about r·e + |e|²/2, so
+# a change of 2 bounds e, and the bias it gives any estimate, to about two σ (most of e lies
+# outside the directions of the parameters); on 30 s, 1 kHz recordings the steps dt·|λ| ≤ 0.4
+# gives changed it at the truth by 1.4 to 70, once doubled by 0.06 to 1.5.
+STEP_CHECK_COST = 2.0
+STEP_CHECK_ROUNDS = 2
+
+
+def _cost(prob: Problem, z) -> float:
+    return float(0.5 * np.sum(np.asarray(prob.primal_residual(z)) ** 2))
 
 
 def _polish(prob: Problem, run: dict, *, max_iter: int, progress: bool, callback) -> dict:

@@ -51,9 +51,9 @@ WINDOW_MAX_ITER = 40
 WINDOW_S = 0.5
 WINDOW_STARTS = 8
 WINDOW_SPREAD = 3.0
-# A chain's local minima lie along the motor/shaft inertia ratio, some tens of percent apart:
-# drawn around the drive's current values within ×3, about one start in four lands in the
-# basin the window's noise level says is right, so 16 starts miss it about once in a hundred
+# A chain's local minima lie along the motor/shaft inertia ratio, some tens of percent apart,
+# so starts drawn around the drive's current (wrong) values straddle the right one: on a 30 s,
+# 1 kHz recording whose 26 window fits all missed one drive's basin, 4 of 16 such starts found it
 EXTRA_STARTS = 16
 EXTRA_ROUNDS = 2
 # A window fit in the right basin leaves each drive's ½Σr² within a few standard deviations

@@ -177,6 +177,12 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
     start = truth.replace(KT2v=truth.KT2v * 1.05, KT1h=truth.KT1h * 0.95, Jmv=truth.Jmv * 1.04)
     res = identify(rec, estimate="KT2v,KT1h,Jmv+Jp1v", init=start, n_starts=1, progress=False)
     assert res["controller_reads"] == "recorded encoders" and res["converged"]
+    # the integration checked at the estimate by doubling its steps
+    from identification.identify import STEP_CHECK_COST
+
+    checks = res["integration"]["step_doubling"]
+    assert checks and checks[-1]["substeps"] == res["integration"]["substeps_per_sample"]
+    assert abs(checks[-1]["doubled_cost_change"]) <= STEP_CHECK_COST
     # σ and the quantization bias from simulated repeats; the minimum's values kept beside
     assert res["uncertainty"]["method"] == "simulated repeats" and res["uncertainty"]["repeats"] == 64
     assert all("fitted" in g and g["gauss_newton_rel_std_pct"] is not None for g in res["groups"].values())

@@ -156,3 +156,47 @@ def test_window_start_is_the_default_where_the_recording_resolves_the_belt_modes
     with pytest.raises(ValueError, match="window_s"):
         _start_defaults(rec, prob, p, -1.0, None, None, "lm")
     assert WINDOW_S > 0
+
+
+def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
+    """window_start's rounds, with the fits replaced by a landscape whose drive-h basin no
+    start or redistribution reaches: the redrawn starts find it, and the other drives keep
+    their choice; a basin that nothing reaches is reported after the last round."""
+    from types import SimpleNamespace
+
+    from identification import window_starts as W
+    from identification.parametrization import group_name
+
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
+    names = [group_name(g) for g in groups]
+    h = [i for i, g in enumerate(groups) if drive_of(g) == "h"]
+    signals = list(OUTPUTS)
+    rec = load_recording(REC)
+
+    def landscape(target):
+        def run(prob, Z, **kw):
+            Z = np.asarray(Z, float)
+            n = prob.rec.n
+            noise = np.random.default_rng(Z.shape[0]).normal(size=(Z.shape[0], n, len(signals)))
+            off = np.abs(Z[:, h[0]] - target) > 0.3         # the motor's inertia outside its basin
+            for c in DRIVE_SIGNALS["h"]:
+                noise[off, :, OUTPUTS.index(c)] *= 1.5
+            return {"Z": Z, "final": {"r": noise.reshape(Z.shape[0], -1)}, "scale": np.ones(Z.shape[0]),
+                    "iterations": 1, "damping": np.array([1e-3])}
+        return run
+
+    problem_at = lambda r: SimpleNamespace(rec=r, groups=groups, names=names, signals=signals,
+                                           g0=np.ones(len(groups)), m=r.n * len(signals))
+    Z0 = np.zeros((4, len(groups)))
+    target = np.log(2.0)          # drive h's basin: the motor side ×2, beyond every redistribution
+    monkeypatch.setattr(W.solve, "run", landscape(target))
+    z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=3.0, seed=1)
+    assert [list(x["drives"]) for x in rep["redrawn"]][:1] == [["h"]] and rep["above_noise"] == {}
+    assert abs(z[h[0]] - target) <= 0.3
+    others = [i for i in range(len(groups)) if i not in h]
+    assert np.all(z[others] == 0.0)
+    assert len(rep["costs"]) == 4 + len(rep["redrawn"]) * W.EXTRA_STARTS + 18
+
+    monkeypatch.setattr(W.solve, "run", landscape(target + 50.0))     # out of every start's reach
+    z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=3.0, seed=1)
+    assert len(rep["redrawn"]) == W.EXTRA_ROUNDS and list(rep["above_noise"]) == ["h"]

@@ -175,6 +175,9 @@ def cmd_identify(args):
         lines.append(f"window start: {w['samples']} samples, start costs "
                      + ", ".join(f"{c:.6g}" for c in w["costs"])
                      + "; groups per drive from starts " + ", ".join(f"{d} {k}" for d, k in w["chosen"].items()))
+    for c in (res.get("integration") or {}).get("step_doubling", []):
+        lines.append(f"integration: {c['substeps']} RK4 steps per sample; doubled, the cost changes by "
+                     f"{c['doubled_cost_change']:.3g}")
     lines += [f"warning: {w}" for w in res["warnings"]]
     summary = {k: res[k] for k in ("converged", "iterations", "wall_time_s", "identifiable", "warnings",
                                    "uncertainty", "multistart")}
