@@ -229,7 +229,9 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
                checkpoint=ck, resume=resume, progress=progress, callback=callback, fingerprint=fp,
                damping0=window["damping"] if window else None)
     checks = []
-    stepped = coarse is not None and optimizer == "lm" and Z0.shape[0] == 1
+    # Replayed on the recorded encoders the arm runs open loop and the integration error
+    # accumulates (replay.H_LAMBDA_RECORDED_ENCODERS); a closed-loop replay corrects it
+    stepped = coarse is not None and prob.measured_feedback and optimizer == "lm" and Z0.shape[0] == 1
     if stepped:
         # step doubling: the fit is only as good as its integration at the estimate; checked
         # where the coarse steps ended (close to the minimum) so that the fine fit runs once,
