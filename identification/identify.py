@@ -316,8 +316,9 @@ def _start_defaults(rec, prob: Problem, nominal: Params, window_s, n_starts, spr
 # a change of the cost ½Σr² above this (in units of the noise, ½ per residual) refits with the
 # doubled steps. An integration error e (noise-scaled) moves the cost by about r·e + |e|²/2, so
 # a change of 2 bounds e, and the bias it gives any estimate, to about two σ (most of e lies
-# outside the directions of the parameters); on 30 s, 1 kHz recordings the steps dt·|λ| ≤ 0.4
-# gives changed it at the truth by 1.4 to 70, once doubled by 0.06 to 1.5.
+# outside the directions of the parameters). Where the coarse fit ends the change is larger
+# than at the minimum (that fit took up the coarse steps' error): on the four truths of
+# benchmarks/experiment_design_truths.json 1.6 to 3e3 there, 0.003 to 0.35 at the estimates.
 STEP_CHECK_COST = 2.0
 STEP_CHECK_ROUNDS = 2
 
