@@ -200,6 +200,15 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     # ones, from where the coarse fit ended (its integration bias is a fraction of a σ to a few
     # σ: one or two Gauss–Newton steps).
     coarse = None if prob.adaptive else substeps(prob.model, p0, loop_setup(rec, p0))
+    at = {} if prob.adaptive else {prob.n_sub: prob}    # the fixed-step problems, by steps
+
+    def steps(n):
+        """The recording's problem with ``n`` fixed RK4 steps per sample (one per ``n``, so
+        that its compiled functions are reused)."""
+        if n not in at:
+            at[n] = Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=n)
+        return at[n]
+
     window = None
     if window_s is not None:
         if n_starts < 2 or optimizer != "lm":
@@ -219,11 +228,9 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
             # mode up to 3× off too)
             p_w = prob.params(z)
             coarse = substeps(prob.model, p_w, loop_setup(rec, p_w))
-            fine = substeps(prob.model, p_w, loop_setup(rec, p_w, measured_feedback=prob.measured_feedback))
-            if fine != prob.n_sub:
-                prob = Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=fine)
+            prob = steps(substeps(prob.model, p_w, loop_setup(rec, p_w, measured_feedback=prob.measured_feedback)))
     polish = (coarse is not None and coarse < prob.n_sub and optimizer == "lm" and Z0.shape[0] == 1)
-    main = Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=coarse) if polish else prob
+    main = steps(coarse) if polish else prob
     fp = main.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist(), window_s))
     run = solve.run(main, Z0, optimizer=optimizer, max_iter=max_iter, lr=lr,
                checkpoint=ck, resume=resume, progress=progress, callback=callback, fingerprint=fp,
@@ -236,13 +243,6 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         # step doubling: the fit is only as good as its integration at the estimate; checked
         # where the coarse steps ended (close to the minimum) so that the fine fit runs once,
         # and again at the end
-        at = {prob.n_sub: prob}
-
-        def steps(n):
-            if n not in at:
-                at[n] = Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=n)
-            return at[n]
-
         def check(n, z):
             change = _cost(steps(2 * n), z) - _cost(steps(n), z)
             checks.append({"substeps": n, "doubled_cost_change": change})

@@ -52,13 +52,14 @@ WINDOW_S = 0.5
 WINDOW_STARTS = 8
 WINDOW_SPREAD = 3.0
 # A chain's local minima lie along the motor/shaft inertia ratio, some tens of percent apart,
-# so starts drawn around the drive's current (wrong) values straddle the right one: on a 30 s,
-# 1 kHz recording whose 26 window fits all missed one drive's basin, 4 of 16 such starts found it
+# so starts drawn around the drive's current (wrong) values straddle the right one (truth 101
+# of benchmarks/experiment_design_truths.json: all 26 window fits missed the radial drive's
+# basin, one round of these starts found it)
 EXTRA_STARTS = 16
 EXTRA_ROUNDS = 2
 # A window fit in the right basin leaves each drive's ½Σr² within a few standard deviations
-# √(n/2) of n/2 (the coarse integration adds ~1–3 of them); the drive's mirror minima sit
-# five and more above
+# √(n/2) of n/2 (the coarse integration adds to them); a mirror minimum sits further above
+# (`redrawn` in the result says by how much)
 NOISE_SD_LIMIT = 4.0
 DRIVE_SIGNALS = {"b": ("theta_mb", "theta", "u_b"),
                  "h": ("theta_mh", "r", "u_h"),
