@@ -171,8 +171,9 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     :data:`~identification.window_starts.WINDOW_SPREAD` unless given; otherwise no window, 4
     starts within ×1.5. A sampled-data controller that runs once per sample is replayed on the recorded
     encoders (:func:`identification.replay.reads_recorded_encoders`); a single start of such a
-    recording is fitted with the closed loop's integration steps up to the minimum and with the
-    finer steps that replay needs for its last iterations; its estimate is then corrected for
+    recording is fitted with the integration steps that step doubling finds enough on the whole
+    recording (:data:`STEP_CHECK_COST`), before the fit (at the window's combination, or the
+    start) and again at the estimate; its estimate is then corrected for
     the bias the encoders' quantization inside the loop causes, and its σ is the spread of
     ``repeats`` simulated repeats of the experiment (:mod:`identification.repeats`; 0: the
     Gauss–Newton σ and the estimate at the minimum).
@@ -194,11 +195,6 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     window_s, n_starts, spread = _start_defaults(rec, prob, preset(preset_name), window_s, n_starts,
                                                  spread, optimizer)
     Z0 = start_points(prob.P, n_starts, spread, seed)
-    # Replayed on the recorded encoders the fit needs finer steps than the closed loop does
-    # (replay.H_LAMBDA_RECORDED_ENCODERS): the start-finding fits and the approach to the
-    # minimum integrate with the closed loop's steps, and the last iterations with the fine
-    # ones, from where the coarse fit ended (its integration bias is a fraction of a σ to a few
-    # σ: one or two Gauss–Newton steps).
     coarse = None if prob.adaptive else substeps(prob.model, p0, loop_setup(rec, p0))
     at = {} if prob.adaptive else {prob.n_sub: prob}    # the fixed-step problems, by steps
 
@@ -209,71 +205,84 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
             at[n] = Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=n)
         return at[n]
 
+    # Replayed on the recorded encoders the model's arm is not held by the feedback: the
+    # integration's error accumulates over the recording (replay.H_LAMBDA_RECORDED_ENCODERS),
+    # and a fit takes it up (the RK4 steps' numerical damping in place of the belts' own). So
+    # the steps are measured, by doubling them, before the fits that set the estimate (on the
+    # whole recording, at the window's combination or the start), and again at the estimate.
+    stepped = (not prob.adaptive and prob.measured_feedback and optimizer == "lm"
+               and (window_s is not None or n_starts == 1))
+    checks: list = []
+
+    def check(n: int, z, where: str) -> bool:
+        err = _doubling_error(steps(n), steps(2 * n), z)
+        checks.append({"substeps": n, "at": where, "doubling_error": err})
+        if err > STEP_CHECK_COST:
+            log(f"integration: {n} RK4 steps per sample differ from {2 * n} by {err:.3g} "
+                f"(½Σ(Δr)², noise units) at the {where}")
+        return err <= STEP_CHECK_COST
+
+    def fine_steps(z, where: str) -> int:
+        p_z = prob.params(z)
+        n = substeps(prob.model, p_z, loop_setup(rec, p_z, measured_feedback=True))
+        for _ in range(STEP_CHECK_ROUNDS):
+            if check(n, z, where):
+                break
+            n *= 2
+        return n
+
+    fine: dict = {}
+
+    def refine_at(r, z):
+        fine["n"] = fine_steps(z, "window's combination")
+        return Problem(r, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=fine["n"])
+
     window = None
     if window_s is not None:
         if n_starts < 2 or optimizer != "lm":
             raise ValueError("identify: a window start needs at least two starts (--starts) and "
                              "the lm optimizer")
+        # the window's fits choose the basins, with the closed loop's (coarser) steps
         z, window = window_start(
             lambda r: Problem(r, p0, groups, model=model, rtol=sim_rtol, atol=sim_atol,
                               highpass_hz=highpass_hz, n_sub=coarse),
-            rec, Z0, window_s, max_iter=max_iter, progress=progress, spread=spread, seed=seed)
+            rec, Z0, window_s, max_iter=max_iter, progress=progress, spread=spread, seed=seed,
+            refine_at=refine_at if stepped else None)
         log(f"window start: {window['samples']} samples; per drive from starts {window['chosen']}"
             + "".join(f"; drives {', '.join(x['drives'])} above their noise: {x['starts']} more starts"
                       for x in window["redrawn"])
             + (f"; then the first {window['refined_s']:.3g} s" if window["refined_s"] else ""))
         Z0 = z[None]
-        if coarse is not None:
+        if stepped:
+            prob = steps(fine["n"] if "n" in fine else fine_steps(z, "window's estimate"))
+        elif coarse is not None:
             # the steps the arm needs are the estimate's, not the guess's (×3 off, its fastest
             # mode up to 3× off too)
             p_w = prob.params(z)
-            coarse = substeps(prob.model, p_w, loop_setup(rec, p_w))
             prob = steps(substeps(prob.model, p_w, loop_setup(rec, p_w, measured_feedback=prob.measured_feedback)))
-    polish = (coarse is not None and coarse < prob.n_sub and optimizer == "lm" and Z0.shape[0] == 1)
-    main = steps(coarse) if polish else prob
-    fp = main.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist(), window_s))
-    run = solve.run(main, Z0, optimizer=optimizer, max_iter=max_iter, lr=lr,
+    elif stepped:
+        prob = steps(fine_steps(Z0[0], "start"))
+    fp = prob.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist(), window_s))
+    run = solve.run(prob, Z0, optimizer=optimizer, max_iter=max_iter, lr=lr,
                checkpoint=ck, resume=resume, progress=progress, callback=callback, fingerprint=fp,
                damping0=window["damping"] if window else None)
-    checks = []
-    # Replayed on the recorded encoders the arm runs open loop and the integration error
-    # accumulates (replay.H_LAMBDA_RECORDED_ENCODERS); a closed-loop replay corrects it
-    stepped = coarse is not None and prob.measured_feedback and optimizer == "lm" and Z0.shape[0] == 1
     if stepped:
-        # step doubling: the fit is only as good as its integration at the estimate; checked
-        # where the coarse steps ended (close to the minimum) so that the fine fit runs once,
-        # and again at the end
-        def check(n, z):
-            change = _cost(steps(2 * n), z) - _cost(steps(n), z)
-            checks.append({"substeps": n, "doubled_cost_change": change})
-            if abs(change) > STEP_CHECK_COST:
-                log(f"integration: {n} RK4 steps per sample change the cost by {change:.3g} against "
-                    f"{2 * n} at the estimate")
-            return abs(change) <= STEP_CHECK_COST
-
-        if polish:
-            n = prob.n_sub
-            while not check(n, run["Z"][0]) and len(checks) < STEP_CHECK_ROUNDS:
-                n *= 2
-            prob = steps(n)
-    if polish:
-        run = _polish(prob, run, max_iter=max_iter, progress=progress, callback=callback)
-    if stepped:
+        # the fit is only as good as its integration at the estimate
         for _ in range(STEP_CHECK_ROUNDS):
-            if check(prob.n_sub, run["Z"][0]):
+            if check(prob.n_sub, run["Z"][0], "estimate"):
                 break
             prob = steps(2 * prob.n_sub)
             run = _polish(prob, run, max_iter=max_iter, progress=progress, callback=callback)
         else:
-            check(prob.n_sub, run["Z"][0])
+            check(prob.n_sub, run["Z"][0], "estimate")
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start, repeats=repeats, seed=seed)
     result["integration"] = {"method": "adaptive" if prob.adaptive else "rk4 fixed steps",
                              "substeps_per_sample": prob.n_sub, "step_doubling": checks}
-    if checks and abs(checks[-1]["doubled_cost_change"]) > STEP_CHECK_COST:
+    if checks and checks[-1]["doubling_error"] > STEP_CHECK_COST:
         result["warnings"].append(
-            f"integration: doubling the {prob.n_sub} RK4 steps per sample still changes the cost by "
-            f"{checks[-1]['doubled_cost_change']:.3g} at the estimate; the estimates may carry the "
-            "integration's error")
+            f"integration: doubling the {prob.n_sub} RK4 steps per sample still changes the simulated "
+            f"signals by {checks[-1]['doubling_error']:.3g} (½Σ(Δr)², noise units) at the estimate; "
+            "the estimates may carry the integration's error")
     result["window_start"] = window
     result["multistart"] = {"starts": int(n_starts), "spread": float(spread), "window_s": window_s}
     if not result["fit"]["simulation_ok"]:
@@ -312,19 +321,23 @@ def _start_defaults(rec, prob: Problem, nominal: Params, window_s, n_starts, spr
             WINDOW_SPREAD if spread is None else spread)
 
 
-# The fixed-step replay's integration error at the estimate, measured by doubling the steps:
-# a change of the cost ½Σr² above this (in units of the noise, ½ per residual) refits with the
-# doubled steps. An integration error e (noise-scaled) moves the cost by about r·e + |e|²/2, so
-# a change of 2 bounds e, and the bias it gives any estimate, to about two σ (most of e lies
-# outside the directions of the parameters). Where the coarse fit ends the change is larger
-# than at the minimum (that fit took up the coarse steps' error): on the four truths of
-# benchmarks/experiment_design_truths.json 1.6 to 3e3 there, 0.003 to 0.35 at the estimates.
+# The fixed-step replay's integration error, measured by doubling the steps: ½Σ(Δr)², Δr the
+# change of the noise-scaled simulated signals (RK4: Δr is 15/16 of the n steps' own error e).
+# Above this the steps are doubled. An error e biases the estimates by the part of e that lies
+# along the parameters' directions, at most |e| jointly in units of their σ (a belt mode's
+# frequency error looks like its stiffness': most of it does): |e| ≤ 2 here. It is measured
+# before the fits that set the estimate as well as at the estimate: a fit with too few steps
+# ends where their numerical damping stands in for the belts' damping (a damping group off by
+# a large factor), and the walk from there to the finer steps' minimum, along the valley the
+# damping groups make, takes tens of iterations on the whole recording.
 STEP_CHECK_COST = 2.0
 STEP_CHECK_ROUNDS = 2
 
 
-def _cost(prob: Problem, z) -> float:
-    return float(0.5 * np.sum(np.asarray(prob.primal_residual(z)) ** 2))
+def _doubling_error(a: Problem, b: Problem, z) -> float:
+    """½Σ(r_b − r_a)² at ``z``: how far apart the two integrations' noise-scaled signals are."""
+    d = np.asarray(b.primal_residual(z)) - np.asarray(a.primal_residual(z))
+    return float(0.5 * np.sum(d ** 2))
 
 
 def _polish(prob: Problem, run: dict, *, max_iter: int, progress: bool, callback) -> dict:

@@ -160,11 +160,14 @@ def redistributions(names, g0: np.ndarray, z: np.ndarray) -> np.ndarray:
 
 
 def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: int,
-                 progress: bool, spread: float = WINDOW_SPREAD, seed: int = 0) -> tuple[np.ndarray, dict]:
+                 progress: bool, spread: float = WINDOW_SPREAD, seed: int = 0,
+                 refine_at=None) -> tuple[np.ndarray, dict]:
     """Fit the starts ``Z0`` to ``rec``'s first ``window_s`` seconds (``problem_at(rec)`` builds
     the problem, each start's prior centred on itself), combine them per drive, fit the
     redistributed combinations too and combine all, then redraw (within ``spread``) the drives
-    still above their noise: ``(z, report)``."""
+    still above their noise; then fit the result to the first √(window_s·duration) seconds
+    (``refine_at(rec, z)`` builds that problem, given the combination ``z``; default
+    ``problem_at``): ``(z, report)``."""
     win = problem_at(head(rec, window_s))
     part = parallel.parts(Z0.shape[0])[1]       # both batches through one compiled function
 
@@ -196,7 +199,8 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
     refined, its, damping = None, 0, None
     mid_s = math.sqrt(window_s * rec.duration)
     if mid_s <= rec.duration / 2:
-        mid = problem_at(head(rec, mid_s))
+        mid = (problem_at(head(rec, mid_s)) if refine_at is None
+               else refine_at(head(rec, mid_s), z))
         run = solve.run(mid, z[None], optimizer="lm", max_iter=max_iter, lr=0.0, checkpoint=None,
                         resume=False, progress=progress, callback=None, fingerprint="")
         z, refined, its = np.asarray(run["Z"][0]), float(mid.rec.duration), int(run["iterations"])

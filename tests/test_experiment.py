@@ -169,8 +169,8 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
         fd = (np.asarray(f(z + e)) - np.asarray(f(z - e))) / (2 * h)
         assert np.linalg.norm(J[:, k] - fd) < 1e-4 * np.linalg.norm(fd), k
 
-    # identify: the closed loop's steps up to the minimum, the finer ones for the last
-    # iterations; the statistics are the fine replay's
+    # identify: the steps measured by doubling them at the start and at the estimate; the
+    # statistics are the replay's with the steps found enough
     from identification.identify import identify
 
     truth = load_params(TRUTH)
@@ -181,8 +181,9 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
     from identification.identify import STEP_CHECK_COST
 
     checks = res["integration"]["step_doubling"]
-    assert checks and checks[-1]["substeps"] == res["integration"]["substeps_per_sample"]
-    assert abs(checks[-1]["doubled_cost_change"]) <= STEP_CHECK_COST
+    assert checks[0]["at"] == "start" and checks[-1]["at"] == "estimate"
+    assert checks[-1]["substeps"] == res["integration"]["substeps_per_sample"]
+    assert 0 < checks[-1]["doubling_error"] <= STEP_CHECK_COST
     # σ and the quantization bias from simulated repeats; the minimum's values kept beside
     assert res["uncertainty"]["method"] == "simulated repeats" and res["uncertainty"]["repeats"] == 64
     assert all("fitted" in g and g["gauss_newton_rel_std_pct"] is not None for g in res["groups"].values())

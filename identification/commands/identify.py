@@ -176,8 +176,8 @@ def cmd_identify(args):
                      + ", ".join(f"{c:.6g}" for c in w["costs"])
                      + "; groups per drive from starts " + ", ".join(f"{d} {k}" for d, k in w["chosen"].items()))
     for c in (res.get("integration") or {}).get("step_doubling", []):
-        lines.append(f"integration: {c['substeps']} RK4 steps per sample; doubled, the cost changes by "
-                     f"{c['doubled_cost_change']:.3g}")
+        lines.append(f"integration at the {c['at']}: {c['substeps']} RK4 steps per sample; doubled, the "
+                     f"signals change by {c['doubling_error']:.3g} (½Σ(Δr)², noise units)")
     lines += [f"warning: {w}" for w in res["warnings"]]
     summary = {k: res[k] for k in ("converged", "iterations", "wall_time_s", "identifiable", "warnings",
                                    "uncertainty", "multistart")}
