@@ -190,7 +190,14 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
     Z0 = np.zeros((4, len(groups)))
     target = np.log(2.0)          # drive h's basin: the motor side ×2, beyond every redistribution
     monkeypatch.setattr(W.solve, "run", landscape(target))
-    z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=3.0, seed=1)
+    # the refinement's problem is built for the first √(window·duration) seconds, given the
+    # combination it starts from (identify chooses its integration steps there)
+    seen = []
+    refine_at = lambda r, zc: seen.append((r.duration, np.array(zc))) or problem_at(r)
+    z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=3.0, seed=1,
+                            refine_at=refine_at)
+    assert len(seen) == 1 and abs(seen[0][0] - np.sqrt(0.5 * rec.duration)) <= 1.0 / rec.sample_rate
+    assert np.array_equal(seen[0][1], z) and rep["refined_s"] == seen[0][0]
     assert [list(x["drives"]) for x in rep["redrawn"]][:1] == [["h"]] and rep["above_noise"] == {}
     assert abs(z[h[0]] - target) <= 0.3
     others = [i for i in range(len(groups)) if i not in h]
