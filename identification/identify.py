@@ -326,11 +326,11 @@ def _start_defaults(rec, prob: Problem, nominal: Params, window_s, n_starts, spr
 # Above this the steps are doubled. An error e biases the estimates by the part of e that lies
 # along the parameters' directions, at most |e| jointly in units of their σ (a belt mode's
 # frequency error looks like its stiffness': most of it does): |e| ≤ 1 here, a bias of at most
-# one σ jointly, on top of the noise's. It is measured
-# before the fits that set the estimate as well as at the estimate: a fit with too few steps
-# ends where their numerical damping stands in for the belts' damping (a damping group off by
-# a large factor), and the walk from there to the finer steps' minimum, along the valley the
-# damping groups make, takes tens of iterations on the whole recording.
+# one σ jointly, on top of the noise's. It is measured before the fits that set the estimate
+# as well as at the estimate: a fit with too few steps ends where their numerical damping
+# stands in for the belts' damping (a damping group off by a large factor), and the walk from
+# there to the finer steps' minimum, along the valley the damping groups make, takes tens of
+# iterations on the whole recording.
 STEP_CHECK_COST = 0.5
 STEP_CHECK_ROUNDS = 2
 
