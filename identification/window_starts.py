@@ -20,10 +20,13 @@ starts that go wrong on different drives can be combined:
 4. each drive's groups are chosen again among all window fits;
 5. a drive whose best window fit still leaves its signals above their noise (its half sum of
    squares more than :data:`NOISE_SD_LIMIT` standard deviations above the ``n/2`` that noise
-   alone gives, n the drive's residuals) sits in another arrangement of its chain, which the
-   starts and redistributions all missed: the combination is fitted again with that drive's
-   groups drawn within the spread around its current values (:data:`EXTRA_STARTS` starts,
-   up to :data:`EXTRA_ROUNDS` rounds), and each drive chosen again (the choice only improves);
+   alone gives, n the drive's residuals) misses a belt mode, or sits in another arrangement
+   of its chain, which the starts and redistributions all missed: the combination is fitted
+   again (:data:`EXTRA_STARTS` starts, up to :data:`EXTRA_ROUNDS` rounds) from that drive's
+   best fits with a mode moved to the peak of the drive's residual spectrum
+   (:mod:`identification.mode_placement`, up to :data:`PLACED_STARTS`) and with the drive's
+   groups drawn within the spread around its current values (the rest), and each drive
+   chosen again (the choice only improves);
 6. on a recording much longer than the window that combination is fitted to its first
    √(window·duration) seconds (a few seconds, at a fraction of the whole recording's cost per
    iteration, where the window left each drive's groups tens of their final σ away), and the
@@ -38,6 +41,7 @@ import math
 import numpy as np
 
 from . import parallel, solve
+from .mode_placement import MIN_CYCLES, ModePlacer, residual_peak_hz
 
 SHARES = (0.35, 0.5, 0.65)     # motor side's share of motor + intermediate-shaft inertia
 KT1_FACTORS = (0.5, 2.0)       # first belt's stiffness, relative to the combination's
@@ -57,6 +61,10 @@ WINDOW_SPREAD = 3.0
 # basin, one round of these starts found it)
 EXTRA_STARTS = 16
 EXTRA_ROUNDS = 2
+# Of those, the most that come from moving a mode to the residual's peak (each of the drive's
+# best PLACE_FITS distinct fits, each of its modes); the rest are drawn
+PLACED_STARTS = 8
+PLACE_FITS = 4
 # A window fit in the right basin leaves each drive's ½Σr² within a few standard deviations
 # √(n/2) of n/2 (the coarse integration adds to them); a mirror minimum sits further above
 # (`redrawn` in the result says by how much)
@@ -137,6 +145,45 @@ def drive_starts(names_groups, z: np.ndarray, drives, spread: float, n: int, rng
     return C
 
 
+def placed_starts(placer: ModePlacer, win, Z: np.ndarray, r: np.ndarray, z: np.ndarray, chosen: dict,
+                  drives, n: int) -> tuple[np.ndarray, dict]:
+    """Up to ``n`` starts from ``z`` in which each of ``drives`` takes the groups of one of its
+    :data:`PLACE_FITS` best distinct window fits (``Z``, residuals ``r``) with one of its modes
+    moved to the peak of its residual spectrum at the chosen fit (:mod:`identification.mode_placement`);
+    the drives' placements are combined row by row (the drives are fitted independently).
+    Returns ``(starts, {drive: peak Hz})``."""
+    signals = list(win.signals)
+    R = r.reshape(r.shape[0], -1, len(signals))
+    costs = drive_costs(win.groups, signals, r)
+    rows, peaks = [], {}
+    for d in drives:
+        cols = [signals.index(c) for c in DRIVE_SIGNALS[d] if c in signals]
+        target = residual_peak_hz(R[chosen[d]][:, cols], win.rec.sample_rate, MIN_CYCLES / win.rec.duration)
+        if target is None:
+            continue
+        peaks[d] = target
+        idx = np.array([i for i, g in enumerate(win.groups) if drive_of(g) == d])
+        seen: list = []
+        placed = []
+        for k in np.argsort(np.where(np.isfinite(costs[d][0]), costs[d][0], np.inf)):
+            if len(seen) == PLACE_FITS or not np.isfinite(costs[d][0][k]):
+                break
+            if any(np.max(np.abs(Z[k][idx] - s)) < 0.05 for s in seen):
+                continue
+            seen.append(Z[k][idx])
+            c = np.array(z, float)
+            c[idx] = Z[k][idx]
+            for f in placer.own_modes(c, idx):
+                p = placer.place(c, idx, float(f), target)
+                if p is not None:
+                    placed.append(p[idx])
+        for i, zd in enumerate(placed[:n]):
+            if i == len(rows):
+                rows.append(np.array(z, float))
+            rows[i][idx] = zd
+    return np.array(rows).reshape(-1, len(z)), peaks
+
+
 def redistributions(names, g0: np.ndarray, z: np.ndarray) -> np.ndarray:
     """Starts from ``z`` with one drive's motor-side and intermediate-shaft inertia
     redistributed (their sum kept, the motor's share each of :data:`SHARES`) and its first
@@ -187,14 +234,19 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
     z, chosen = combine(win.groups, list(win.signals), Z, r, costs)
     rng = np.random.default_rng(seed + 1)
     rounds = []
+    placer = None
     for _ in range(EXTRA_ROUNDS):
         loud = above_noise(win.groups, list(win.signals), r, chosen)
         if not loud:
             break
-        Zx, rx, cx = fit(drive_starts(win.groups, z, set(loud), spread, EXTRA_STARTS, rng))
+        placer = placer or ModePlacer(win)
+        P, peaks = placed_starts(placer, win, Z, r, z, chosen, loud, PLACED_STARTS)
+        X = np.concatenate([P, drive_starts(win.groups, z, set(loud), spread, EXTRA_STARTS - len(P), rng)])
+        Zx, rx, cx = fit(X)
         Z, r, costs = np.concatenate([Z, Zx]), np.concatenate([r, rx]), np.concatenate([costs, cx])
         z, chosen = combine(win.groups, list(win.signals), Z, r, costs)
-        rounds.append({"drives": loud, "starts": EXTRA_STARTS})
+        rounds.append({"drives": loud, "starts": EXTRA_STARTS, "placed": int(len(P)),
+                       "residual_peak_hz": peaks})
     loud = above_noise(win.groups, list(win.signals), r, chosen)
     refined, its, damping = None, 0, None
     mid_s = math.sqrt(window_s * rec.duration)
@@ -212,7 +264,7 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
                "refined_s": refined, "refine_iterations": its, "damping": damping}
 
 
-__all__ = ["DRIVE_SIGNALS", "EXTRA_ROUNDS", "EXTRA_STARTS", "KT1_FACTORS", "NOISE_SD_LIMIT", "SHARES",
-           "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD", "WINDOW_STARTS", "above_noise", "combine",
-           "drive_costs", "drive_of", "drive_starts", "head", "redistributions", "resolves_belt_modes",
-           "window_start"]
+__all__ = ["DRIVE_SIGNALS", "EXTRA_ROUNDS", "EXTRA_STARTS", "KT1_FACTORS", "NOISE_SD_LIMIT", "PLACED_STARTS",
+           "PLACE_FITS", "SHARES", "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD", "WINDOW_STARTS",
+           "above_noise", "combine", "drive_costs", "drive_of", "drive_starts", "head", "placed_starts",
+           "redistributions", "resolves_belt_modes", "window_start"]

@@ -179,8 +179,10 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
             n = prob.rec.n
             noise = np.random.default_rng(Z.shape[0]).normal(size=(Z.shape[0], n, len(signals)))
             off = np.abs(Z[:, h[0]] - target) > 0.3         # the motor's inertia outside its basin
+            missed = 3.0 * np.sin(2 * np.pi * 60.0 * prob.rec.t)    # the mode it then misses
             for c in DRIVE_SIGNALS["h"]:
                 noise[off, :, OUTPUTS.index(c)] *= 1.5
+            noise[off, :, OUTPUTS.index("theta_mh")] += missed
             return {"Z": Z, "final": {"r": noise.reshape(Z.shape[0], -1)}, "scale": np.ones(Z.shape[0]),
                     "iterations": 1, "damping": np.array([1e-3])}
         return run
@@ -189,6 +191,14 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
                                            g0=np.ones(len(groups)), m=r.n * len(signals))
     Z0 = np.zeros((4, len(groups)))
     target = np.log(2.0)          # drive h's basin: the motor side ×2, beyond every redistribution
+
+    class NoMode:                 # a model whose modes none of the drive's groups move
+        def __init__(self, win):
+            pass
+
+        def own_modes(self, z, idx):
+            return np.zeros(0)
+    monkeypatch.setattr(W, "ModePlacer", NoMode)
     monkeypatch.setattr(W.solve, "run", landscape(target))
     # the refinement's problem is built for the first √(window·duration) seconds, given the
     # combination it starts from (identify chooses its integration steps there)
@@ -203,6 +213,29 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
     others = [i for i in range(len(groups)) if i not in h]
     assert np.all(z[others] == 0.0)
     assert len(rep["costs"]) == 4 + len(rep["redrawn"]) * W.EXTRA_STARTS + 18
+    assert rep["redrawn"][0]["placed"] == 0 and abs(rep["redrawn"][0]["residual_peak_hz"]["h"] - 60.0) < 1.0
+
+    # a mode moved to the residual's peak finds the basin at once: one round, and those starts
+    placed = []
+
+    class Placer(NoMode):
+        def own_modes(self, z, idx):
+            return np.array([90.0, 140.0])
+
+        def place(self, z, idx, f, to):
+            placed.append((f, to, list(idx)))
+            out = np.array(z, float)
+            out[idx] = 0.0
+            out[h[0]] = basin if f == 90.0 else basin + 5.0
+            return out
+    basin = target + 1.0                                        # beyond the redrawn starts (×1.1)
+    monkeypatch.setattr(W, "ModePlacer", Placer)
+    monkeypatch.setattr(W.solve, "run", landscape(basin))
+    z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=1.1, seed=1)
+    assert len(rep["redrawn"]) == 1 and rep["above_noise"] == {}
+    assert rep["redrawn"][0]["placed"] == W.PLACED_STARTS and abs(z[h[0]] - basin) <= 0.3
+    assert len(placed) == 2 * W.PLACE_FITS and all(abs(to - 60.0) < 1.0 and i == h for _, to, i in placed)
+    assert np.all(z[others] == 0.0)
 
     monkeypatch.setattr(W.solve, "run", landscape(target + 50.0))     # out of every start's reach
     z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=3.0, seed=1)

@@ -1,0 +1,123 @@
+r"""Starts that put a drive's belt mode where the recording shows it.
+
+Over a window of many cycles of a lightly damped belt mode, output error is a narrow dip in
+that mode's frequency: a model whose mode is ten percent off explains the oscillation no
+better than one without it, so the fit from there moves the mode out of the way (a motor
+inertia a tenth of the truth puts it at several times its frequency) and stops, and starts
+drawn at random in ×[1/3, 3] rarely land in the dip. The recording says where the mode is:
+the drive's residuals at its best fit are dominated by the oscillation the model misses, and
+the peak of their spectrum is its frequency f*.
+
+From a fit of that drive, each oscillatory mode of the model that belongs to the drive (one
+that the drive's groups move) is moved to f* along the shortest path in the drive's log
+groups z_d: Newton steps on the tracked mode's log-frequency,
+
+    Δz_d = g · Δ / |g|²,   g = ∂ log f/∂z_d (finite differences),   Δ = log(f*/f) capped,
+
+the minimum-norm change that moves log f by Δ; the modes are the eigenvalues of the linearised
+closed loop at the starting equilibrium (as :func:`identification.replay.oscillatory_modes_hz`).
+The results are fitted like any other start.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .replay import _closed_loop_jacobian
+
+MIN_CYCLES = 10        # a mode that makes fewer cycles in the window has a basin the starts' spread covers
+STEP_LOG = 0.3         # largest change of log f per Newton step (the path has to track one mode)
+TOL_LOG = 0.002        # placed: within 0.2 % of f*
+MAX_STEPS = 25
+FD_STEP = 0.01         # finite-difference step in log group value
+OWN_MODE = 0.05        # |∂ log f/∂z_d| above which a mode belongs to the drive
+
+
+def residual_peak_hz(r, sample_rate: float, min_hz: float) -> float | None:
+    """The frequency [Hz] of the largest peak above ``min_hz`` (and below Nyquist) of the summed
+    power spectra of the residual signals ``r`` (n, S) (Hann window, zero-padded eight times);
+    None where the window is too short to have one."""
+    r = np.asarray(r, float)
+    n = r.shape[0]
+    if n < 8:
+        return None
+    x = (r - r.mean(axis=0)) * np.hanning(n)[:, None]
+    power = np.sum(np.abs(np.fft.rfft(x, 8 * n, axis=0)) ** 2, axis=1)
+    f = np.fft.rfftfreq(8 * n, 1.0 / sample_rate)
+    band = (f >= min_hz) & (f < 0.5 * sample_rate)
+    if not np.any(band):
+        return None
+    return float(f[band][np.argmax(power[band])])
+
+
+class ModePlacer:
+    """Oscillatory modes of ``problem``'s linearised loop as a function of its log groups, and
+    the placement of one of them (see the module)."""
+
+    def __init__(self, problem):
+        model, setup = problem.model, problem.setup
+        self._jac = jax.jit(jax.vmap(lambda z: _closed_loop_jacobian(model, problem.params(z), setup)))
+
+    def modes_hz(self, Z) -> list[np.ndarray]:
+        """Each row of ``Z``'s oscillatory modes [Hz] (|Im λ| > 0.1·|Re λ|, one per pair), ascending."""
+        out = []
+        for a in np.asarray(self._jac(jnp.asarray(Z, dtype=jnp.float64))):
+            if not np.all(np.isfinite(a)):
+                out.append(np.zeros(0))
+                continue
+            lam = np.linalg.eigvals(a)
+            out.append(np.sort(np.abs(lam[lam.imag > 0.1 * np.abs(lam.real)])) / (2 * np.pi))
+        return out
+
+    def _sensitivities(self, z, idx):
+        """``(modes, g)``: the modes at ``z`` and, for each, ∂ log f/∂z[idx] (the nearest mode of
+        each perturbed point)."""
+        Z = np.tile(np.asarray(z, float), (len(idx) + 1, 1))
+        Z[np.arange(1, len(idx) + 1), idx] += FD_STEP
+        M = self.modes_hz(Z)
+        g = np.zeros((len(M[0]), len(idx)))
+        for q in range(len(idx)):
+            if not len(M[q + 1]):
+                return M[0], None
+            for j, f in enumerate(M[0]):
+                near = M[q + 1][np.argmin(np.abs(np.log(M[q + 1] / f)))]
+                g[j, q] = (math.log(near) - math.log(f)) / FD_STEP
+        return M[0], g
+
+    def own_modes(self, z, idx) -> np.ndarray:
+        """The modes [Hz] at ``z`` that the groups ``idx`` move."""
+        M, g = self._sensitivities(z, idx)
+        if g is None or not len(M):
+            return np.zeros(0)
+        return M[np.linalg.norm(g, axis=1) > OWN_MODE]
+
+    def place(self, z, idx, f_from: float, target: float) -> np.ndarray | None:
+        """``z`` with the groups ``idx`` changed so that its mode at ``f_from`` [Hz] sits at
+        ``target``; None where the mode cannot be followed there (it stops oscillating, or
+        stops moving)."""
+        z = np.array(z, float)
+        f = f_from
+        for _ in range(MAX_STEPS):
+            M, g = self._sensitivities(z, idx)
+            if g is None or not len(M):
+                return None
+            j = int(np.argmin(np.abs(np.log(M / f))))
+            if abs(math.log(M[j] / f)) > 0.5 * STEP_LOG:     # lost it
+                return None
+            f, gj = float(M[j]), g[j]
+            err = math.log(target / f)
+            if abs(err) <= TOL_LOG:
+                return z
+            if gj @ gj < OWN_MODE ** 2:
+                return None
+            step = float(np.clip(err, -STEP_LOG, STEP_LOG))
+            z[idx] += gj * step / (gj @ gj)
+            f *= math.exp(step)
+        return None
+
+
+__all__ = ["MIN_CYCLES", "ModePlacer", "residual_peak_hz"]
