@@ -237,7 +237,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         fine["n"] = fine_steps(z, "window's combination")
         return Problem(r, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=fine["n"])
 
-    window = None
+    window, early = None, []
     if window_s is not None:
         if n_starts < 2 or optimizer != "lm":
             raise ValueError("identify: a window start needs at least two starts (--starts) and "
@@ -252,6 +252,13 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
             + "".join(f"; drives {', '.join(x['drives'])} above their noise: {x['starts']} more starts"
                       for x in window["redrawn"])
             + (f"; then the first {window['refined_s']:.3g} s" if window["refined_s"] else ""))
+        if window["above_noise"]:
+            # said now: the whole recording's fit from here can take many slow iterations
+            early.append("window start: " + ", ".join(f"drive {d}'s signals {x:.0f}" for d, x in window["above_noise"].items())
+                         + " standard deviations above their noise at the best of every window fit: the whole "
+                         "recording is fitted from outside that drive's basin and may end in another local "
+                         "minimum (more --starts, or an --init closer to the arm)")
+            log(f"warning: {early[-1]}")
         Z0 = z[None]
         if stepped:
             prob = steps(fine["n"] if "n" in fine else fine_steps(z, "window's estimate"))
@@ -276,6 +283,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         else:
             check(prob.n_sub, run["Z"][0], "estimate")
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start, repeats=repeats, seed=seed)
+    result["warnings"] = early + result["warnings"]
     result["integration"] = {"method": "adaptive" if prob.adaptive else "rk4 fixed steps",
                              "substeps_per_sample": prob.n_sub, "step_doubling": checks}
     if checks and checks[-1]["doubling_error"] > STEP_CHECK_COST:

@@ -240,3 +240,15 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
     monkeypatch.setattr(W.solve, "run", landscape(target + 50.0))     # out of every start's reach
     z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=3.0, seed=1)
     assert len(rep["redrawn"]) == W.EXTRA_ROUNDS and list(rep["above_noise"]) == ["h"]
+
+
+def test_identify_warns_at_once_when_the_window_leaves_a_drive_above_its_noise(monkeypatch):
+    from identification import identify as I
+
+    def window_start(problem_at, rec, Z0, window_s, **kw):
+        return Z0[0], {"samples": 101, "chosen": {"other": 0}, "redrawn": [], "refined_s": None,
+                       "above_noise": {"h": 37.4}, "damping": None}
+    monkeypatch.setattr(I, "window_start", window_start)
+    out = I.identify(REC, estimate="KT2h", window_s=0.5, n_starts=2, max_iter=2, progress=False, repeats=0)
+    assert "drive h's signals 37 standard deviations above their noise" in out["warnings"][0]
+    assert out["window_start"]["above_noise"] == {"h": 37.4}
