@@ -250,6 +250,8 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
             refine_at=refine_at if stepped else None)
         log(f"window start: {window['samples']} samples; per drive from starts {window['chosen']}"
             + "".join(f"; drives {', '.join(x['drives'])} above their noise: {x['starts']} more starts"
+                      + "".join(f", drive {d}'s mode moved to its residuals' {f:.1f} Hz in {x['placed']} of them"
+                                for d, f in x["residual_peak_hz"].items() if x["placed"])
                       for x in window["redrawn"])
             + (f"; then the first {window['refined_s']:.3g} s" if window["refined_s"] else ""))
         if window["above_noise"]:
