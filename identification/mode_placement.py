@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .replay import _closed_loop_jacobian
+from .replay import closed_loop_jacobian
 
 MIN_CYCLES = 10        # a mode that makes fewer cycles in the window has a basin the starts' spread covers
 STEP_LOG = 0.3         # largest change of log f per Newton step (the path has to track one mode)
@@ -60,7 +60,7 @@ class ModePlacer:
 
     def __init__(self, problem):
         model, setup = problem.model, problem.setup
-        self._jac = jax.jit(jax.vmap(lambda z: _closed_loop_jacobian(model, problem.params(z), setup)))
+        self._jac = jax.jit(jax.vmap(lambda z: closed_loop_jacobian(model, problem.params(z), setup)))
 
     def modes_hz(self, Z) -> list[np.ndarray]:
         """Each row of ``Z``'s oscillatory modes [Hz] (|Im λ| > 0.1·|Re λ|, one per pair), ascending."""

@@ -224,14 +224,16 @@ def substeps(model, p: Params, setup: LoopSetup) -> int:
     for a controller that reads the recorded encoders), λ the eigenvalues of the closed
     loop's Jacobian at the starting equilibrium (with the continuous PID: the fastest modes are
     the plant's own)."""
-    lam = np.linalg.eigvals(np.asarray(_closed_loop_jacobian(model, p, setup)))
+    lam = np.linalg.eigvals(np.asarray(closed_loop_jacobian(model, p, setup)))
     h = float(setup.ts[1] - setup.ts[0]) / max(setup.cycles, 1)    # per controller period
     bound = H_LAMBDA if setup.measured is None else H_LAMBDA_RECORDED_ENCODERS
     return max(1, int(np.ceil(h * float(np.max(np.abs(lam))) / bound)))
 
 
 @eqx.filter_jit
-def _closed_loop_jacobian(model, p: Params, setup: LoopSetup):
+def closed_loop_jacobian(model, p: Params, setup: LoopSetup):
+    """∂ṡ/∂s of the closed loop (plant state and PID state s) at the starting equilibrium:
+    its eigenvalues are the loop's modes."""
     y0, u_hold = static_equilibrium(model, p, setup.ref_q[0])
     pid = _pid(p, setup, u_hold - setup.u_ff)
     s0 = jnp.concatenate([y0, pid.init_state()])
@@ -247,7 +249,7 @@ def _closed_loop_jacobian(model, p: Params, setup: LoopSetup):
 def oscillatory_modes_hz(model, p: Params, setup: LoopSetup) -> list[float]:
     """Frequencies [Hz] of the closed loop's oscillatory modes at the starting equilibrium
     (eigenvalues λ of its Jacobian with |Im λ| > 0.1·|Re λ|, frequency |λ|/2π), ascending."""
-    lam = np.linalg.eigvals(np.asarray(_closed_loop_jacobian(model, p, setup)))
+    lam = np.linalg.eigvals(np.asarray(closed_loop_jacobian(model, p, setup)))
     return sorted({round(float(abs(l)) / (2 * np.pi), 1) for l in lam if abs(l.imag) > 0.1 * abs(l.real)})
 
 

@@ -65,6 +65,7 @@ EXTRA_ROUNDS = 2
 # best PLACE_FITS distinct fits, each of its modes); the rest are drawn
 PLACED_STARTS = 8
 PLACE_FITS = 4
+DISTINCT_LOG = 0.05            # fits closer than this in every log group are one minimum
 # A window fit in the right basin leaves each drive's ½Σr² within a few standard deviations
 # √(n/2) of n/2 (the coarse integration adds to them); a mirror minimum sits further above
 # (`redrawn` in the result says by how much)
@@ -168,7 +169,7 @@ def placed_starts(placer: ModePlacer, win, Z: np.ndarray, r: np.ndarray, z: np.n
         for k in np.argsort(np.where(np.isfinite(costs[d][0]), costs[d][0], np.inf)):
             if len(seen) == PLACE_FITS or not np.isfinite(costs[d][0][k]):
                 break
-            if any(np.max(np.abs(Z[k][idx] - s)) < 0.05 for s in seen):
+            if any(np.max(np.abs(Z[k][idx] - s)) < DISTINCT_LOG for s in seen):
                 continue
             seen.append(Z[k][idx])
             c = np.array(z, float)
