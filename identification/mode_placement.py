@@ -14,9 +14,18 @@ groups z_d: Newton steps on the tracked mode's log-frequency,
 
     Δz_d = g · Δ / |g|²,   g = ∂ log f/∂z_d (finite differences),   Δ = log(f*/f) capped,
 
-the minimum-norm change that moves log f by Δ; the modes are the eigenvalues of the linearised
-closed loop at the starting equilibrium (as :func:`identification.replay.oscillatory_modes_hz`).
-The results are fitted like any other start.
+the minimum-norm change that moves log f by Δ; or (:meth:`ModePlacer.place_split`) by the
+split of the drive's motor-side and intermediate-shaft inertia alone, their sum and the
+stiffnesses kept (the minimum-norm path moves the first belt's stiffness too, and with it the
+belt's stretch under the load, which the slow motion shows). The modes tracked are the
+eigenvalues of the linearised closed loop at the starting equilibrium (as
+:func:`identification.replay.oscillatory_modes_hz`) that the moved groups move: another
+drive's mode, which the tracked one may cross, is not followed. The results are fitted like
+any other start.
+
+The residual's peak is the excitation line the missed mode amplifies most, near the mode but
+not necessarily at it, so the split places the mode at several offsets from it
+(:data:`identification.window_starts.SPLIT_TARGETS`).
 """
 
 from __future__ import annotations
@@ -99,19 +108,66 @@ class ModePlacer:
         """``z`` with the groups ``idx`` changed so that its mode at ``f_from`` [Hz] sits at
         ``target``; None where the mode cannot be followed there (it stops oscillating, or
         stops moving)."""
+        out = self._follow(z, idx, f_from, target)
+        return None if out is None else out[0]
+
+    def place_split(self, z, i1: int, i2: int, g0, f_from: float, target: float) -> np.ndarray | None:
+        """``z`` with the inertia of groups ``i1`` and ``i2`` (initial values ``g0``) split anew,
+        their sum kept, so that its mode at ``f_from`` [Hz] sits at ``target``; None where no
+        split puts it there. Unlike :meth:`place`, the stiffnesses stay as they are (and with
+        them the belts' stretch under a load, which the slow motion shows)."""
+        z = np.array(z, float)
+        a, b = g0[i1] * math.exp(z[i1]), g0[i2] * math.exp(z[i2])
+        total, u = a + b, math.log(a / b)
+
+        def at(us):
+            Z = np.tile(z, (len(us), 1))
+            share = 1.0 / (1.0 + np.exp(-np.asarray(us)))
+            Z[:, i1] = np.log(share * total / g0[i1])
+            Z[:, i2] = np.log((1.0 - share) * total / g0[i2])
+            return Z
+        f = f_from
+        for _ in range(MAX_STEPS):
+            Z = at([u, u + FD_STEP])
+            M0, M1 = self.modes_hz(Z)
+            if not len(M0) or not len(M1):
+                return None
+            # the modes the split moves (another drive's, which the tracked one may cross, stay)
+            G = np.array([(math.log(M1[np.argmin(np.abs(np.log(M1 / m)))]) - math.log(m)) / FD_STEP
+                          for m in M0])
+            own = np.abs(G) > OWN_MODE
+            if not np.any(own):
+                return None
+            j = int(np.argmin(np.where(own, np.abs(np.log(M0 / f)), np.inf)))
+            f0, g = float(M0[j]), float(G[j])
+            if abs(math.log(f0 / f)) > 0.5 * STEP_LOG:
+                return None
+            err = math.log(target / f0)
+            if abs(err) <= TOL_LOG:
+                return Z[0]
+            step = float(np.clip(err, -STEP_LOG, STEP_LOG))
+            u += float(np.clip(step / g, -2.0, 2.0))      # a logit step of 2: the share ×e² at most
+            f = f0 * math.exp(step)
+        return None
+
+    def _follow(self, z, idx, f_from: float, target: float):
+        """``(z, f)`` with the mode tracked from ``f_from`` to ``target``, or None."""
         z = np.array(z, float)
         f = f_from
         for _ in range(MAX_STEPS):
             M, g = self._sensitivities(z, idx)
             if g is None or not len(M):
                 return None
-            j = int(np.argmin(np.abs(np.log(M / f))))
+            own = np.linalg.norm(g, axis=1) > OWN_MODE    # another drive's modes may be crossed
+            if not np.any(own):
+                return None
+            j = int(np.argmin(np.where(own, np.abs(np.log(M / f)), np.inf)))
             if abs(math.log(M[j] / f)) > 0.5 * STEP_LOG:     # lost it
                 return None
             f, gj = float(M[j]), g[j]
             err = math.log(target / f)
             if abs(err) <= TOL_LOG:
-                return z
+                return z, f
             if gj @ gj < OWN_MODE ** 2:
                 return None
             step = float(np.clip(err, -STEP_LOG, STEP_LOG))

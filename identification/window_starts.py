@@ -66,6 +66,11 @@ EXTRA_ROUNDS = 2
 PLACED_STARTS = 8
 PLACE_FITS = 4
 DISTINCT_LOG = 0.05            # fits closer than this in every log group are one minimum
+# The residual's peak is the excitation line the missed mode amplifies most: near the mode,
+# not at it (truth 109 of benchmarks/experiment_design.py: peak 266 Hz, mode 253 Hz, and the
+# starts whose mode sat 2–15 % below the mode found it, those above did not); so the split
+# of the inertia places the mode at these offsets (log) from the peak
+SPLIT_TARGETS = (-0.25, -0.2, -0.15, -0.1, -0.05, 0.0, 0.05)
 # A window fit in the right basin leaves each drive's ½Σr² within a few standard deviations
 # √(n/2) of n/2 (the coarse integration adds to them); a mirror minimum sits further above
 # (`redrawn` in the result says by how much)
@@ -149,25 +154,31 @@ def drive_starts(names_groups, z: np.ndarray, drives, spread: float, n: int, rng
 def placed_starts(placer: ModePlacer, win, Z: np.ndarray, r: np.ndarray, z: np.ndarray, chosen: dict,
                   drives, n: int) -> tuple[np.ndarray, dict]:
     """Up to ``n`` starts from ``z`` in which each of ``drives`` takes the groups of one of its
-    :data:`PLACE_FITS` best distinct window fits (``Z``, residuals ``r``) with one of its modes
-    moved to the peak of its residual spectrum at the chosen fit (:mod:`identification.mode_placement`);
-    the drives' placements are combined row by row (the drives are fitted independently).
-    Returns ``(starts, {drive: peak Hz})``."""
+    best distinct window fits (``Z``, residuals ``r``; at most :data:`PLACE_FITS`) with one of
+    its modes moved near the peak f* of its residual spectrum at the chosen fit
+    (:mod:`identification.mode_placement`): to f* along the shortest path in the drive's groups,
+    and to f*·exp(each of :data:`SPLIT_TARGETS`) by the split of its motor-side and
+    intermediate-shaft inertia alone. The drives' starts are combined row by row (the drives
+    are fitted independently). Returns ``(starts, {drive: peak Hz})``."""
     signals = list(win.signals)
     R = r.reshape(r.shape[0], -1, len(signals))
     costs = drive_costs(win.groups, signals, r)
+    g0 = np.asarray(win.g0)
     rows, peaks = [], {}
+    min_hz = MIN_CYCLES / win.rec.duration
     for d in drives:
         cols = [signals.index(c) for c in DRIVE_SIGNALS[d] if c in signals]
-        target = residual_peak_hz(R[chosen[d]][:, cols], win.rec.sample_rate, MIN_CYCLES / win.rec.duration)
-        if target is None:
+        peak = residual_peak_hz(R[chosen[d]][:, cols], win.rec.sample_rate, min_hz)
+        if peak is None:
             continue
-        peaks[d] = target
+        peaks[d] = peak
         idx = np.array([i for i, g in enumerate(win.groups) if drive_of(g) == d])
+        split = [win.names.index(k) for k in (f"Jm{d}+Jp1{d}", f"Jp2{d}+Jp3{d}") if k in win.names]
+        cost_d = np.where(np.isfinite(costs[d][0]), costs[d][0], np.inf)
         seen: list = []
         placed = []
-        for k in np.argsort(np.where(np.isfinite(costs[d][0]), costs[d][0], np.inf)):
-            if len(seen) == PLACE_FITS or not np.isfinite(costs[d][0][k]):
+        for k in np.argsort(cost_d):
+            if len(seen) == PLACE_FITS or len(placed) >= n or not np.isfinite(cost_d[k]):
                 break
             if any(np.max(np.abs(Z[k][idx] - s)) < DISTINCT_LOG for s in seen):
                 continue
@@ -175,9 +186,13 @@ def placed_starts(placer: ModePlacer, win, Z: np.ndarray, r: np.ndarray, z: np.n
             c = np.array(z, float)
             c[idx] = Z[k][idx]
             for f in placer.own_modes(c, idx):
-                p = placer.place(c, idx, float(f), target)
-                if p is not None:
-                    placed.append(p[idx])
+                if f < min_hz:
+                    continue
+                tries = [placer.place(c, idx, float(f), peak)]
+                if len(split) == 2:
+                    tries += [placer.place_split(c, *split, g0, float(f), peak * math.exp(t))
+                              for t in SPLIT_TARGETS]
+                placed += [p[idx] for p in tries if p is not None]
         for i, zd in enumerate(placed[:n]):
             if i == len(rows):
                 rows.append(np.array(z, float))
@@ -266,6 +281,6 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
 
 
 __all__ = ["DRIVE_SIGNALS", "EXTRA_ROUNDS", "EXTRA_STARTS", "KT1_FACTORS", "NOISE_SD_LIMIT", "PLACED_STARTS",
-           "PLACE_FITS", "SHARES", "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD", "WINDOW_STARTS",
+           "PLACE_FITS", "SHARES", "SPLIT_TARGETS", "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD", "WINDOW_STARTS",
            "above_noise", "combine", "drive_costs", "drive_of", "drive_starts", "head", "placed_starts",
            "redistributions", "resolves_belt_modes", "window_start"]

@@ -52,5 +52,32 @@ def test_a_drive_mode_is_moved_to_the_target_by_its_own_groups_only():
     for m in own_h:                                             # the radial drive's modes stay
         assert np.min(np.abs(np.log(after / m))) < 1e-3, (m, after)
     assert len(before) == len(after)
-    # a target the mode cannot reach along its own groups without ceasing to oscillate
-    assert placer.place(z0, v, f, 1e-3 * f) is None
+    # a target farther than the steps allowed reach (MAX_STEPS·STEP_LOG in log f)
+    assert placer.place(z0, v, f, 1e-6 * f) is None
+
+
+def test_a_split_of_the_inertia_moves_the_mode_and_keeps_the_sum_and_the_stiffnesses():
+    from identification.identify import Problem
+    from identification.parametrization import BASE_GROUPS_UNKNOWN, group_name
+    from identification.recording import load_recording
+    from identification.window_starts import drive_of, head
+    from robotau_jax.params import preset
+
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
+    names = [group_name(g) for g in groups]
+    prob = Problem(head(load_recording(REC), 0.5), preset("thesis_tables"), groups)
+    placer = ModePlacer(prob)
+    z0 = np.zeros(len(groups))
+    v = np.array([i for i, g in enumerate(groups) if drive_of(g) == "v"])
+    i1, i2 = names.index("Jmv+Jp1v"), names.index("Jp2v+Jp3v")
+    f = float(placer.own_modes(z0, v)[-1])
+    g0 = np.asarray(prob.g0)
+    for target in (0.9 * f, 1.05 * f):                           # within the range the split reaches here
+        z = placer.place_split(z0, i1, i2, g0, f, target)
+        assert z is not None, target
+        after = placer.modes_hz(z[None])[0]
+        assert np.min(np.abs(np.log(after / target))) <= TOL_LOG
+        np.testing.assert_allclose(g0[i1] * np.exp(z[i1]) + g0[i2] * np.exp(z[i2]), g0[i1] + g0[i2], rtol=1e-12)
+        others = np.setdiff1d(np.arange(len(groups)), [i1, i2])
+        np.testing.assert_array_equal(z[others], z0[others])
+    assert placer.place_split(z0, i1, i2, g0, f, 0.9 * f)[i1] > 0 > placer.place_split(z0, i1, i2, g0, f, 1.05 * f)[i1]

@@ -216,11 +216,15 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
     assert rep["redrawn"][0]["placed"] == 0 and abs(rep["redrawn"][0]["residual_peak_hz"]["h"] - 60.0) < 1.0
 
     # a mode moved to the residual's peak finds the basin at once: one round, and those starts
-    placed = []
+    placed, split = [], []
 
     class Placer(NoMode):
         def own_modes(self, z, idx):
             return np.array([90.0, 140.0])
+
+        def place_split(self, z, i1, i2, g0, f, to):
+            split.append((names[i1], names[i2], to))
+            return None                                        # no split reaches it
 
         def place(self, z, idx, f, to):
             placed.append((f, to, list(idx)))
@@ -235,6 +239,9 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
     assert len(rep["redrawn"]) == 1 and rep["above_noise"] == {}
     assert rep["redrawn"][0]["placed"] == W.PLACED_STARTS and abs(z[h[0]] - basin) <= 0.3
     assert len(placed) == 2 * W.PLACE_FITS and all(abs(to - 60.0) < 1.0 and i == h for _, to, i in placed)
+    assert {(a, b) for a, b, _ in split} == {("Jmh+Jp1h", "Jp2h+Jp3h")}
+    np.testing.assert_allclose(sorted({round(np.log(to / rep["redrawn"][0]["residual_peak_hz"]["h"]), 6)
+                                       for _, _, to in split}), sorted(W.SPLIT_TARGETS), atol=1e-6)
     assert np.all(z[others] == 0.0)
 
     monkeypatch.setattr(W.solve, "run", landscape(target + 50.0))     # out of every start's reach
