@@ -67,9 +67,9 @@ PLACED_STARTS = 8
 PLACE_FITS = 4
 DISTINCT_LOG = 0.05            # fits closer than this in every log group are one minimum
 # The residual's peak is the excitation line the missed mode amplifies most: near the mode,
-# not at it (truth 109 of benchmarks/experiment_design.py: peak 266 Hz, mode 253 Hz, and the
-# starts whose mode sat 2–15 % below the mode found it, those above did not); so the split
-# of the inertia places the mode at these offsets (log) from the peak
+# not at it, and a start whose mode sits a little below the true one finds its basin more
+# often than one above it; so the split of the inertia places the mode at these offsets (log)
+# from the peak, leaning downwards
 SPLIT_TARGETS = (-0.25, -0.2, -0.15, -0.1, -0.05, 0.0, 0.05)
 # A window fit in the right basin leaves each drive's ½Σr² within a few standard deviations
 # √(n/2) of n/2 (the coarse integration adds to them); a mirror minimum sits further above
