@@ -3,7 +3,7 @@ r"""Starts that put a drive's belt mode where the recording shows it.
 Over a window of many cycles of a lightly damped belt mode, output error is a narrow dip in
 that mode's frequency: a model whose mode is ten percent off explains the oscillation no
 better than one without it, so the fit from there moves the mode out of the way (a motor
-inertia a tenth of the truth puts it at several times its frequency) and stops, and starts
+inertia far below the truth's puts it far above its frequency) and stops, and starts
 drawn at random in ×[1/3, 3] rarely land in the dip. The recording says where the mode is:
 the drive's residuals at its best fit are dominated by the oscillation the model misses, and
 the peak of their spectrum is its frequency f*.
