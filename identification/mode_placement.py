@@ -44,6 +44,7 @@ TOL_LOG = 0.002        # placed: within 0.2 % of f*
 MAX_STEPS = 25
 FD_STEP = 0.01         # finite-difference step in log group value
 OWN_MODE = 0.05        # |∂ log f/∂z_d| above which a mode belongs to the drive
+MAX_LOCAL_STEP = 2.0   # largest change of a local coordinate per step (a log group, or the split's logit)
 
 
 def residual_peak_hz(r, sample_rate: float, min_hz: float) -> float | None:
@@ -82,24 +83,50 @@ class ModePlacer:
             out.append(np.sort(np.abs(lam[lam.imag > 0.1 * np.abs(lam.real)])) / (2 * np.pi))
         return out
 
-    def _sensitivities(self, z, idx):
-        """``(modes, g)``: the modes at ``z`` and, for each, ∂ log f/∂z[idx] (the nearest mode of
-        each perturbed point)."""
-        Z = np.tile(np.asarray(z, float), (len(idx) + 1, 1))
-        Z[np.arange(1, len(idx) + 1), idx] += FD_STEP
+    def _sensitivities(self, Z):
+        """``(modes, g)``: the modes at ``Z[0]`` and, for each, ∂ log f/∂w_q by the nearest mode
+        of each point ``Z[q + 1]`` = the base moved by :data:`FD_STEP` in local coordinate q;
+        g None where a point has no oscillatory mode."""
         M = self.modes_hz(Z)
-        g = np.zeros((len(M[0]), len(idx)))
-        for q in range(len(idx)):
-            if not len(M[q + 1]):
+        g = np.zeros((len(M[0]), len(M) - 1))
+        for q, Mq in enumerate(M[1:]):
+            if not len(Mq):
                 return M[0], None
             for j, f in enumerate(M[0]):
-                near = M[q + 1][np.argmin(np.abs(np.log(M[q + 1] / f)))]
-                g[j, q] = (math.log(near) - math.log(f)) / FD_STEP
+                g[j, q] = (math.log(Mq[np.argmin(np.abs(np.log(Mq / f)))]) - math.log(f)) / FD_STEP
         return M[0], g
+
+    @staticmethod
+    def _groups(z, idx):
+        """Local coordinates: the log groups ``idx`` moved from ``z``."""
+        z = np.asarray(z, float)
+
+        def at(W):
+            Z = np.tile(z, (len(W), 1))
+            Z[:, idx] += W
+            return Z
+        return at, len(idx)
+
+    @staticmethod
+    def _split(z, i1: int, i2: int, g0):
+        """Local coordinate: the logit of the share of groups ``i1`` and ``i2``'s summed inertia
+        that ``i1`` holds, moved from ``z``'s (the sum kept)."""
+        z = np.asarray(z, float)
+        a, b = g0[i1] * math.exp(z[i1]), g0[i2] * math.exp(z[i2])
+        total, u0 = a + b, math.log(a / b)
+
+        def at(W):
+            Z = np.tile(z, (len(W), 1))
+            share = 1.0 / (1.0 + np.exp(-(u0 + np.asarray(W)[:, 0])))
+            Z[:, i1] = np.log(share * total / g0[i1])
+            Z[:, i2] = np.log((1.0 - share) * total / g0[i2])
+            return Z
+        return at, 1
 
     def own_modes(self, z, idx) -> np.ndarray:
         """The modes [Hz] at ``z`` that the groups ``idx`` move."""
-        M, g = self._sensitivities(z, idx)
+        at, k = self._groups(z, idx)
+        M, g = self._sensitivities(at(np.vstack([np.zeros(k), FD_STEP * np.eye(k)])))
         if g is None or not len(M):
             return np.zeros(0)
         return M[np.linalg.norm(g, axis=1) > OWN_MODE]
@@ -108,54 +135,23 @@ class ModePlacer:
         """``z`` with the groups ``idx`` changed so that its mode at ``f_from`` [Hz] sits at
         ``target``; None where the mode cannot be followed there (it stops oscillating, or
         stops moving)."""
-        out = self._follow(z, idx, f_from, target)
-        return None if out is None else out[0]
+        return self._track(*self._groups(z, idx), f_from, target)
 
     def place_split(self, z, i1: int, i2: int, g0, f_from: float, target: float) -> np.ndarray | None:
         """``z`` with the inertia of groups ``i1`` and ``i2`` (initial values ``g0``) split anew,
         their sum kept, so that its mode at ``f_from`` [Hz] sits at ``target``; None where no
         split puts it there. Unlike :meth:`place`, the stiffnesses stay as they are (and with
         them the belts' stretch under a load, which the slow motion shows)."""
-        z = np.array(z, float)
-        a, b = g0[i1] * math.exp(z[i1]), g0[i2] * math.exp(z[i2])
-        total, u = a + b, math.log(a / b)
+        return self._track(*self._split(z, i1, i2, g0), f_from, target)
 
-        def at(us):
-            Z = np.tile(z, (len(us), 1))
-            share = 1.0 / (1.0 + np.exp(-np.asarray(us)))
-            Z[:, i1] = np.log(share * total / g0[i1])
-            Z[:, i2] = np.log((1.0 - share) * total / g0[i2])
-            return Z
+    def _track(self, at, k: int, f_from: float, target: float) -> np.ndarray | None:
+        """Newton steps in the local coordinates w (``at(W)``: the points of rows W) that move
+        the mode tracked from ``f_from`` to ``target``: the point, or None."""
+        w = np.zeros(k)
         f = f_from
         for _ in range(MAX_STEPS):
-            Z = at([u, u + FD_STEP])
-            M0, M1 = self.modes_hz(Z)
-            if not len(M0) or not len(M1):
-                return None
-            # the modes the split moves (another drive's, which the tracked one may cross, stay)
-            G = np.array([(math.log(M1[np.argmin(np.abs(np.log(M1 / m)))]) - math.log(m)) / FD_STEP
-                          for m in M0])
-            own = np.abs(G) > OWN_MODE
-            if not np.any(own):
-                return None
-            j = int(np.argmin(np.where(own, np.abs(np.log(M0 / f)), np.inf)))
-            f0, g = float(M0[j]), float(G[j])
-            if abs(math.log(f0 / f)) > 0.5 * STEP_LOG:
-                return None
-            err = math.log(target / f0)
-            if abs(err) <= TOL_LOG:
-                return Z[0]
-            step = float(np.clip(err, -STEP_LOG, STEP_LOG))
-            u += float(np.clip(step / g, -2.0, 2.0))      # a logit step of 2: the share ×e² at most
-            f = f0 * math.exp(step)
-        return None
-
-    def _follow(self, z, idx, f_from: float, target: float):
-        """``(z, f)`` with the mode tracked from ``f_from`` to ``target``, or None."""
-        z = np.array(z, float)
-        f = f_from
-        for _ in range(MAX_STEPS):
-            M, g = self._sensitivities(z, idx)
+            Z = at(w + np.vstack([np.zeros(k), FD_STEP * np.eye(k)]))
+            M, g = self._sensitivities(Z)
             if g is None or not len(M):
                 return None
             own = np.linalg.norm(g, axis=1) > OWN_MODE    # another drive's modes may be crossed
@@ -167,12 +163,12 @@ class ModePlacer:
             f, gj = float(M[j]), g[j]
             err = math.log(target / f)
             if abs(err) <= TOL_LOG:
-                return z, f
-            if gj @ gj < OWN_MODE ** 2:
-                return None
+                return Z[0]
             step = float(np.clip(err, -STEP_LOG, STEP_LOG))
-            z[idx] += gj * step / (gj @ gj)
-            f *= math.exp(step)
+            dw = gj * step / (gj @ gj)
+            scale = min(1.0, MAX_LOCAL_STEP / float(np.max(np.abs(dw))))
+            w = w + scale * dw
+            f *= math.exp(scale * step)
         return None
 
 
