@@ -23,8 +23,9 @@ starts that go wrong on different drives can be combined:
    alone gives, n the drive's residuals) misses a belt mode, or sits in another arrangement
    of its chain, which the starts and redistributions all missed: the combination is fitted
    again (:data:`EXTRA_STARTS` starts, up to :data:`EXTRA_ROUNDS` rounds) from that drive's
-   best fits with a mode moved to the peak of the drive's residual spectrum
-   (:mod:`identification.mode_placement`, up to :data:`PLACED_STARTS`) and with the drive's
+   best fits with a mode moved near the peak of the drive's residual spectrum, by its groups
+   or by the split of its inertia (:mod:`identification.mode_placement`, up to
+   :data:`PLACED_STARTS`) and with the drive's
    groups drawn within the spread around its current values (the rest), and each drive
    chosen again (the choice only improves);
 6. on a recording much longer than the window that combination is fitted to its first
@@ -61,7 +62,7 @@ WINDOW_SPREAD = 3.0
 # basin, one round of these starts found it)
 EXTRA_STARTS = 16
 EXTRA_ROUNDS = 2
-# Of those, the most that come from moving a mode to the residual's peak (each of the drive's
+# Of those, the most that come from moving a mode near the residual's peak (each of the drive's
 # best PLACE_FITS distinct fits, each of its modes); the rest are drawn
 PLACED_STARTS = 8
 PLACE_FITS = 4
@@ -151,6 +152,11 @@ def drive_starts(names_groups, z: np.ndarray, drives, spread: float, n: int, rng
     return C
 
 
+def chain_groups(d: str) -> tuple[str, str, str]:
+    """Drive ``d``'s two-mass chain as base groups: motor side, intermediate shaft, first belt."""
+    return f"Jm{d}+Jp1{d}", f"Jp2{d}+Jp3{d}", f"KT1{d}"
+
+
 def placed_starts(placer: ModePlacer, win, Z: np.ndarray, r: np.ndarray, z: np.ndarray, chosen: dict,
                   drives, n: int) -> tuple[np.ndarray, dict]:
     """Up to ``n`` starts from ``z`` in which each of ``drives`` takes the groups of one of its
@@ -173,7 +179,7 @@ def placed_starts(placer: ModePlacer, win, Z: np.ndarray, r: np.ndarray, z: np.n
             continue
         peaks[d] = peak
         idx = np.array([i for i, g in enumerate(win.groups) if drive_of(g) == d])
-        split = [win.names.index(k) for k in (f"Jm{d}+Jp1{d}", f"Jp2{d}+Jp3{d}") if k in win.names]
+        split = [win.names.index(k) for k in chain_groups(d)[:2] if k in win.names]
         cost_d = np.where(np.isfinite(costs[d][0]), costs[d][0], np.inf)
         seen: list = []
         placed = []
@@ -207,7 +213,7 @@ def redistributions(names, g0: np.ndarray, z: np.ndarray) -> np.ndarray:
     estimated as ``Jm+Jp1``, ``Jp2+Jp3``, ``KT1``."""
     out = []
     for d in DRIVE_SIGNALS:
-        keys = (f"Jm{d}+Jp1{d}", f"Jp2{d}+Jp3{d}", f"KT1{d}")
+        keys = chain_groups(d)
         if not all(k in names for k in keys):
             continue
         i1, i2, ik = (names.index(k) for k in keys)
@@ -282,5 +288,5 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
 
 __all__ = ["DRIVE_SIGNALS", "EXTRA_ROUNDS", "EXTRA_STARTS", "KT1_FACTORS", "NOISE_SD_LIMIT", "PLACED_STARTS",
            "PLACE_FITS", "SHARES", "SPLIT_TARGETS", "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD", "WINDOW_STARTS",
-           "above_noise", "combine", "drive_costs", "drive_of", "drive_starts", "head", "placed_starts",
+           "above_noise", "chain_groups", "combine", "drive_costs", "drive_of", "drive_starts", "head", "placed_starts",
            "redistributions", "resolves_belt_modes", "window_start"]
