@@ -10,8 +10,9 @@ the spread of estimates over noise seeds.
    log-uniform factors in [0.5, 2], numpy seed 100 + k): a recording of that experiment with a
    sampled-data PID at the sample rate on quantized encoders (``record --excitation``,
    ``--controller-period 1/rate``), identified by ``identify`` from a start whose 24 groups are
-   off by log-uniform factors in [1/3, 3] (one start, timed). Reported: the groups within 2 %
-   relative σ, each one's error against its truth in % and in σ.
+   off by log-uniform factors in [1/3, 3] (``--starts``, ``--spread``, ``--window``; timed).
+   Reported: the groups within 2 % relative σ, each one's error against its truth in % and in
+   σ.
 3. For the first truth: ``--seeds`` recordings differing only in the noise seed, each
    identified from the truth; the standard deviation of the estimates of every identifiable
    group against its Cramér–Rao bound at that truth (the ratio should lie in [1/1.5, 1.5]).

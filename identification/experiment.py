@@ -110,7 +110,8 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
             "voltage": None if volt is None else volt.to_json(),
             "criterion": f"D-optimal, regularised at {100 * TARGET_REL_STD:g} % relative std: "
                          "maximise sum_i log(lambda_i(F) + 1/s^2), F the Fisher information of the "
-                         "noise-scaled outputs in the log groups",
+                         "noise-scaled outputs in the log groups (a direction within s counts as "
+                         "log lambda_i, one far short of it hardly at all)",
             "limits": {"joint_margin_fraction": o.margin, "max_speed": list(o.max_speed),
                        "voltage_fraction": o.voltage_fraction},
             "feasibility": res["feasibility"],

@@ -23,11 +23,16 @@ Criterion: a D-optimal design regularised at the target precision,
 
     maximise  Σᵢ log(λᵢ(F) + 1/s²)        s = :data:`TARGET_REL_STD` (2 %)
 
-(λᵢ the eigenvalues of F). Plain D-optimality (log det F) is invariant to how each group is
-scaled but spends effort on directions already known far better than needed; the worst
-Cramér–Rao bound is not differentiable where the worst group changes. With the ``1/s²``
-floor a direction determined to better than 2 % hardly counts any more, and the gradient goes
-to the groups still short of it.
+(λᵢ the eigenvalues of F). A direction determined well within the target (λᵢ ≫ 1/s²)
+contributes log λᵢ, as in plain D-optimality: every halving of its σ is worth the same,
+whatever the group's scale. A direction far short of it (λᵢ ≪ 1/s²) contributes
+log(1/s²) + s²·λᵢ, nearly nothing: plain log det F, which goes to −∞ with its weakest
+direction, would put the effort into that direction (the intermediate shafts' damping c2);
+the floor keeps it on the directions within reach of the target. The worst Cramér–Rao bound
+is not differentiable where the worst group changes.
+
+The design is computed at ``p``, the best estimate so far, and the bound holds there: the
+belts' modes, and where the excitation must put its voltage, move with the arm's parameters.
 
 Constraints a rig imposes, as quadratic penalties during the optimisation and checked on the
 result: the reference inside the joint limits with a margin, its speed below ``max_speed``,
