@@ -26,9 +26,10 @@ Criterion: a D-optimal design regularised at the target precision,
 (λᵢ the eigenvalues of F). A direction determined well within the target (λᵢ ≫ 1/s²)
 contributes log λᵢ, as in plain D-optimality: every halving of its σ is worth the same,
 whatever the group's scale. A direction far short of it (λᵢ ≪ 1/s²) contributes
-log(1/s²) + s²·λᵢ, nearly nothing: plain log det F, which goes to −∞ with its weakest
-direction, would put the effort into that direction (the intermediate shafts' damping c2);
-the floor keeps it on the directions within reach of the target. The worst Cramér–Rao bound
+log(1/s²) + s²·λᵢ, nearly nothing: in plain log det F, which goes to −∞ with its weakest
+direction, a direction's gradient is dλᵢ/λᵢ, largest for the weakest (the intermediate
+shafts' damping c2); the floor takes that weight away from directions far short of the
+target. The worst Cramér–Rao bound
 is not differentiable where the worst group changes.
 
 The design is computed at ``p``, the best estimate so far, and the bound holds there: the
