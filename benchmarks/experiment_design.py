@@ -16,11 +16,15 @@ the spread of estimates over noise seeds.
 3. For the first truth: ``--seeds`` recordings differing only in the noise seed, each
    identified from the truth; the standard deviation of the estimates of every identifiable
    group against its Cramér–Rao bound at that truth (the ratio should lie in [1/1.5, 1.5]).
+
+``--periodic`` runs the same with the designed reference's drift removed, the baseline for what
+the drift does to the simulated repeats' spread.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -150,6 +154,9 @@ def main(argv=None) -> int:
                          "default identify's, 0: none)")
     ap.add_argument("--description-error", action="store_true",
                     help="also: a sampled-data recording replayed as sampled and as continuous")
+    ap.add_argument("--periodic", action="store_true",
+                    help="the designed reference without its drift: every period reads the encoders at "
+                         "the same place within a count (the baseline the drift is measured against)")
     ap.add_argument("--limits", action="store_true",
                     help="also: what would bring the groups short of 2 %% there, at the design point and at "
                          "each truth (CRB with 4x the "
@@ -163,6 +170,10 @@ def main(argv=None) -> int:
                          periods=a.periods, iterations=a.iterations,
                          record=RecordOptions(motor_counts_per_rev=a.motor_counts), highpass_hz=a.highpass)
     d = design(shipped, opts, progress=True)
+    if a.periodic:
+        traj = dataclasses.replace(d["trajectory"], drift=None)
+        d.update(trajectory=traj, experiment=dataclasses.replace(d["experiment"], reference=traj))
+        d["after_repeats"] = predicted_spread(shipped, opts, d["experiment"])
     names = d["names"]
     res["design"] = {"wall_s": d["wall_s"], "feasibility": d["feasibility"],
                      "predicted_rel_std_pct": dict(zip(names, (100 * d["after"]).tolist())),

@@ -146,6 +146,15 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
         raise DataError(f"{side}: 'reference' must hold the Fourier series (a, b, period_s, centre)") from None
     if a.ndim != 2 or a.shape[0] != 3 or b.shape != a.shape or centre.shape != (3,) or not period > 0:
         raise DataError(f"{side}: 'reference' has the wrong shape: a, b must be 3 x K, centre 3 numbers")
+    drift = ref.get("drift_per_s")
+    if drift is not None:
+        try:
+            drift = np.asarray(drift, float)
+        except (TypeError, ValueError):
+            drift = None
+        if drift is None or drift.shape != (3,) or not np.all(np.isfinite(drift)):
+            raise DataError(f"{side}: 'reference.drift_per_s' must be 3 finite numbers (rad/s, m/s, m/s); "
+                            f"got {ref.get('drift_per_s')!r}")
     for k in ("duration_s", "sample_rate_hz"):
         if not isinstance(meta.get(k), (int, float)) or not meta[k] > 0:
             raise DataError(f"{side}: {k!r} must be a positive number")
@@ -160,7 +169,7 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
         F = volt.freqs.shape
         if volt.freqs.ndim != 1 or volt.phases.shape != (3,) + F or volt.amplitudes.shape != (3,) + F:
             raise DataError(f"{side}: 'voltage' has the wrong shape: phases and amplitudes must be 3 x F")
-    return Experiment(FourierTrajectory(a, b, period, centre), volt), meta
+    return Experiment(FourierTrajectory(a, b, period, centre, drift), volt), meta
 
 
 __all__ = ["EXPERIMENT_FORMAT", "Experiment", "Multisine", "TARGET_REL_STD", "crb", "load_experiment",

@@ -237,6 +237,21 @@ class _Design:
                 "peak_voltage_fraction": (np.max(np.abs(y[:, 6:9]), axis=0) / self.umax).tolist()}
 
 
+def quantization_drift(p: Params, opts: DesignOptions) -> np.ndarray:
+    r"""The reference's drift (3,) [rad/s, m/s]: one motor-encoder count over the experiment,
+
+        d_j = (2π / counts_per_rev) / N_j / duration        N_j = motor_to_link_ratio.
+
+    A periodic reference makes every period read each encoder at the same place within its
+    count: the quantization errors repeat instead of averaging out over the periods, and the
+    estimates scatter up to √periods times the bound. Drifting by one count over the
+    experiment starts period k a k/periods of a count further along, so the periods' errors
+    cover the count evenly; the motion itself changes by less than one count.
+    """
+    res = _encoder_resolution(opts.record)["theta_mb"]
+    return np.asarray(res / np.asarray(motor_to_link_ratio(p), float) / opts.duration, float)
+
+
 def recording_options(opts: DesignOptions, experiment: Experiment) -> RecordOptions:
     """The recorder's options for ``experiment`` as designed under ``opts``: its duration, sample
     rate and controller period, the sensors and gains of ``opts.record``."""
@@ -332,7 +347,8 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
     F0, _ = fisher_all(a0, b0, v0)
     F1, y1 = fisher_all(a_opt, b_opt, v_opt)
     _, _, (a_p, b_p, centre) = _fourier(a_opt, b_opt, d.period, d.centre, d.t)
-    traj = FourierTrajectory(np.asarray(a_p), np.asarray(b_p), d.period, np.asarray(centre))
+    traj = FourierTrajectory(np.asarray(a_p), np.asarray(b_p), d.period, np.asarray(centre),
+                             quantization_drift(p, opts))
     volt = None if v_opt is None else Multisine(np.asarray(d.freqs), np.asarray(d.phases),
                                                 np.exp(np.asarray(v_opt)))
     names = [group_name(g) for g in d.groups]
@@ -355,4 +371,4 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
             "n_sub": d.n_sub, "wall_s": time.perf_counter() - t0, "options": opts}
 
 
-__all__ = ["DesignOptions", "design", "predicted_spread", "recording_options"]
+__all__ = ["DesignOptions", "design", "predicted_spread", "quantization_drift", "recording_options"]

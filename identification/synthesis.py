@@ -47,21 +47,30 @@ def fourier_series(a, b, period, centre, t):
 
 @dataclass
 class FourierTrajectory:
-    r"""q_j(t) = c_j + Σ_k a_jk/(kω)·sin(kωt) − b_jk/(kω)·cos(kωt) + o_j, ω = 2π/period.
+    r"""q_j(t) = c_j + Σ_k a_jk/(kω)·sin(kωt) − b_jk/(kω)·cos(kωt) + o_j + d_j·t, ω = 2π/period.
 
-    Coefficients satisfy Σ_k a_jk = 0 and Σ_k k·b_jk = 0: zero velocity and acceleration at
-    t = 0 (and at every period), so the arm starts from rest; ``o_j`` centres the excursion.
+    Coefficients satisfy Σ_k a_jk = 0 and Σ_k k·b_jk = 0: zero acceleration at t = 0 (and at
+    every period) and, without drift, zero velocity, so the arm starts from rest; ``o_j``
+    centres the excursion. The drift ``d`` (per second, default none) moves each period a
+    little along, so that the periods do not read the encoders at the same place within a count
+    (:func:`identification.optimal_design.quantization_drift`).
     """
 
     a: np.ndarray          # (3, K)
     b: np.ndarray          # (3, K)
     period: float
     centre: np.ndarray     # (3,)
+    drift: np.ndarray | None = None     # (3,) per second
 
     def __call__(self, t: np.ndarray):
+        t = np.asarray(t, float)
         q, qd = fourier_series(jnp.asarray(self.a), jnp.asarray(self.b), self.period,
-                               jnp.asarray(self.centre), jnp.asarray(t, float))
-        return np.asarray(q), np.asarray(qd)
+                               jnp.asarray(self.centre), jnp.asarray(t))
+        q, qd = np.asarray(q), np.asarray(qd)
+        if self.drift is not None:
+            d = np.asarray(self.drift, float)
+            q, qd = q + np.multiply.outer(t, d), qd + d
+        return q, qd
 
     @staticmethod
     def random(rng: np.random.Generator, period: float, n_harmonics: int = 5,
@@ -84,8 +93,11 @@ class FourierTrajectory:
         return tr
 
     def to_json(self) -> dict:
-        return {"type": "fourier", "period_s": self.period, "a": self.a.tolist(),
-                "b": self.b.tolist(), "centre": self.centre.tolist()}
+        out = {"type": "fourier", "period_s": self.period, "a": self.a.tolist(),
+               "b": self.b.tolist(), "centre": self.centre.tolist()}
+        if self.drift is not None:
+            out["drift_per_s"] = np.asarray(self.drift, float).tolist()
+        return out
 
 
 @dataclass

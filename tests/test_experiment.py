@@ -136,6 +136,14 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
     assert side["identifiable_repeats"] is None and d["repeats_rel_std_pct"] is None
     assert all(g["rel_std_pct_repeats"] is None for g in side["predicted"].values())
     assert (tmp_path / "exc.png").stat().st_size > 0
+    from identification.optimal_design import DesignOptions, quantization_drift
+    from robotau_jax.params import load_params
+
+    assert np.allclose(side["reference"]["drift_per_s"],
+                       quantization_drift(load_params(TRUTH), DesignOptions(duration=1.0)), rtol=1e-9)
+    from identification.experiment import load_experiment
+
+    assert np.array_equal(load_experiment(exc)[0].reference.drift, side["reference"]["drift_per_s"])
     rec = tmp_path / "rec.csv"
     rc, r = run_cli("record", "--params", str(TRUTH), "--excitation", str(exc),
                     "--controller-period", "0.001", "--out", str(rec), "--seed", "4")
@@ -143,8 +151,6 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
     recording = load_recording(rec)
     assert recording.meta["controller"]["sample_period_s"] == 0.001
     assert "u_exc_v" in recording.columns and recording.n == 1001
-    from robotau_jax.params import load_params
-
     groups = [("KT2v",), ("KT1h",), ("Jmv", "Jp1v")]
     prob = Problem(recording, load_params(TRUTH), groups)
     assert prob.setup.cycles == 1 and prob.setup.u_exc is not None and prob.measured_feedback
@@ -228,6 +234,12 @@ def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
     bad.with_suffix(".json").write_text(json.dumps({"format": "robotau-experiment/1", "reference": {"a": [1]}}))
     rc, d = run_cli("record", "--params", str(TRUTH), "--excitation", str(bad), "--out", str(tmp_path / "r2.csv"))
     assert rc == 2 and "reference" in d["error"]
+    bad.with_suffix(".json").write_text(json.dumps({
+        "format": "robotau-experiment/1", "duration_s": 1.0, "sample_rate_hz": 1000.0,
+        "reference": {"a": [[1.0], [1.0], [1.0]], "b": [[0.0], [0.0], [0.0]], "period_s": 1.0,
+                      "centre": [0.0, 0.3, 0.3], "drift_per_s": [1e-6, 2e-6]}}))
+    rc, d = run_cli("record", "--params", str(TRUTH), "--excitation", str(bad), "--out", str(tmp_path / "r2.csv"))
+    assert rc == 2 and "drift_per_s" in d["error"] and "bad.json" in d["error"]
     rc, d = run_cli("record", "--params", str(TRUTH), "--rate", "1000", "--controller-period", "0.0003",
                     "--out", str(tmp_path / "rec.csv"))
     assert rc == 2 and "must divide" in d["error"]
@@ -279,6 +291,27 @@ def test_simulated_repeats_scatter_like_recordings_of_the_same_experiment(tmp_pa
     # the model's encoders in the replay's controller: no quantization inside its loop to repeat
     with pytest.raises(ValueError, match="recorded encoders"):
         simulated_repeats(Problem(recs[0], p, groups, measured_feedback=False), np.zeros(3), J)
+
+
+def test_a_drifting_reference_moves_each_period_along_by_its_drift():
+    """The drift adds d·t to the reference and d to its speed, so each period starts d·period
+    further along; :func:`quantization_drift` is one motor count over the experiment."""
+    from identification.optimal_design import DesignOptions, quantization_drift
+    from identification.synthesis import FourierTrajectory
+    from robotau_jax.drive import motor_to_link_ratio
+    from robotau_jax.params import load_params
+
+    periodic = FourierTrajectory.random(np.random.default_rng(5), 0.5, 3, (0.02, 0.005, 0.005))
+    d = np.array([1e-6, -2e-7, 3e-7])
+    drifting = FourierTrajectory(periodic.a, periodic.b, periodic.period, periodic.centre, d)
+    t = np.linspace(0.0, 2.0, 401)
+    (q0, qd0), (q1, qd1) = periodic(t), drifting(t)
+    assert np.allclose(q1 - q0, np.outer(t, d), rtol=0, atol=1e-14) and np.allclose(qd1 - qd0, d, rtol=0, atol=1e-14)
+    assert np.allclose(drifting(t + 0.5)[0] - q1, d * 0.5, rtol=0, atol=1e-12)
+    p = load_params(TRUTH)
+    opts = DesignOptions(duration=30.0)
+    one_count = quantization_drift(p, opts) * opts.duration * np.asarray(motor_to_link_ratio(p), float)
+    assert np.allclose(one_count, 2 * np.pi / opts.record.motor_counts_per_rev, rtol=1e-12)
 
 
 def test_the_design_predicts_the_repeats_spread_only_for_a_controller_on_the_recorded_encoders():
