@@ -242,9 +242,10 @@ def quantization_drift(p: Params, opts: DesignOptions) -> np.ndarray:
 
         d_j = (2π / counts_per_rev) / N_j / duration        N_j = motor_to_link_ratio.
 
-    A periodic reference makes every period read each encoder at the same place within its
-    count: the quantization errors repeat instead of averaging out over the periods, and the
-    estimates scatter up to √periods times the bound. Drifting by one count over the
+    Where the closed loop's motion repeats from one period to the next, a periodic reference
+    makes every period read each encoder at the same place within its count: the quantization
+    errors repeat instead of averaging out over the periods, and the estimates scatter up to
+    √periods times the bound. Drifting by one count over the
     experiment starts period k a k/periods of a count further along, so the periods' errors
     cover the count evenly; the motion itself changes by less than one count.
     """
