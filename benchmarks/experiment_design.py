@@ -173,7 +173,9 @@ def main(argv=None) -> int:
     if a.periodic:
         traj = dataclasses.replace(d["trajectory"], drift=None)
         d.update(trajectory=traj, experiment=dataclasses.replace(d["experiment"], reference=traj))
+        t0 = time.perf_counter()
         d["after_repeats"] = predicted_spread(shipped, opts, d["experiment"])
+        d["repeats_wall_s"] = time.perf_counter() - t0
     names = d["names"]
     res["design"] = {"wall_s": d["wall_s"], "feasibility": d["feasibility"],
                      "predicted_rel_std_pct": dict(zip(names, (100 * d["after"]).tolist())),
