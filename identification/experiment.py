@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .io import DataError, check_outputs, read_json, write_json, write_table
-from .recording import EXC_COLS, REF_COLS
+from .recording import EXC_COLS, REF_COLS, vec3
 from .synthesis import FourierTrajectory
 
 EXPERIMENT_FORMAT = "robotau-experiment/1"
@@ -148,13 +148,7 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
         raise DataError(f"{side}: 'reference' has the wrong shape: a, b must be 3 x K, centre 3 numbers")
     drift = ref.get("drift_per_s")
     if drift is not None:
-        try:
-            drift = np.asarray(drift, float)
-        except (TypeError, ValueError):
-            drift = None
-        if drift is None or drift.shape != (3,) or not np.all(np.isfinite(drift)):
-            raise DataError(f"{side}: 'reference.drift_per_s' must be 3 finite numbers (rad/s, m/s, m/s); "
-                            f"got {ref.get('drift_per_s')!r}")
+        drift = np.asarray(vec3(drift, "'reference.drift_per_s' (rad/s, m/s, m/s)", str(side)))
     for k in ("duration_s", "sample_rate_hz"):
         if not isinstance(meta.get(k), (int, float)) or not meta[k] > 0:
             raise DataError(f"{side}: {k!r} must be a positive number")

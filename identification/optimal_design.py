@@ -247,7 +247,7 @@ def quantization_drift(p: Params, opts: DesignOptions) -> np.ndarray:
     errors repeat instead of averaging out over the periods, and the estimates scatter up to
     √periods times the bound. Drifting by one count over the
     experiment starts period k a k/periods of a count further along, so the periods' errors
-    cover the count evenly; the motion itself changes by less than one count.
+    cover the count evenly; the motion itself changes by at most one count.
     """
     res = _encoder_resolution(opts.record)["theta_mb"]
     return np.asarray(res / np.asarray(motor_to_link_ratio(p), float) / opts.duration, float)
