@@ -228,7 +228,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         for _ in range(STEP_CHECK_ROUNDS):
             if check(n, z, where):
                 break
-            n *= 2
+            n = finer_steps(n, checks[-1]["doubling_error"])
         return n
 
     fine: dict = {}
@@ -280,7 +280,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         for _ in range(STEP_CHECK_ROUNDS):
             if check(prob.n_sub, run["Z"][0], "estimate"):
                 break
-            prob = steps(2 * prob.n_sub)
+            prob = steps(finer_steps(prob.n_sub, checks[-1]["doubling_error"]))
             run = _polish(prob, run, max_iter=max_iter, progress=progress, callback=callback)
         else:
             check(prob.n_sub, run["Z"][0], "estimate")
@@ -333,7 +333,7 @@ def _start_defaults(rec, prob: Problem, nominal: Params, window_s, n_starts, spr
 
 # The fixed-step replay's integration error, measured by doubling the steps: ½Σ(Δr)², Δr the
 # change of the noise-scaled simulated signals (RK4: Δr is 15/16 of the n steps' own error e).
-# Above this the steps are doubled. An error e biases the estimates by the part of e that lies
+# Above this the steps are refined (finer_steps). An error e biases the estimates by the part of e that lies
 # along the parameters' directions, at most |e| jointly in units of their σ (a belt mode's
 # frequency error looks like its stiffness': most of it does): |e| ≤ 1 here, a bias of at most
 # one σ jointly, on top of the noise's. It is measured before the fits that set the estimate
@@ -343,6 +343,21 @@ def _start_defaults(rec, prob: Problem, nominal: Params, window_s, n_starts, spr
 # iterations on the whole recording.
 STEP_CHECK_COST = 0.5
 STEP_CHECK_ROUNDS = 2
+
+
+def finer_steps(n: int, err: float) -> int:
+    r"""The RK4 steps per sample after ``n`` steps measured ``err`` = ½Σ(Δr)² against ``2n``:
+    the fewest predicted to bring it within half of :data:`STEP_CHECK_COST`, at least ``n + 1``
+    and at most ``2n``. RK4's global error goes as h⁴, so ½Σ(Δr)² as n⁻⁸:
+
+        m = ⌈n·(err / (½·STEP_CHECK_COST))^{1/8}⌉.
+
+    Doubling on every failed check would pay twice the steps for every fit that follows where
+    a few more would do (the cost of a fit, its Jacobian and the simulated repeats grows with
+    the steps); the cap keeps a prediction from outside the h⁴ regime to one doubling, and the
+    steps chosen are checked again like the first."""
+    m = math.ceil(n * (max(err, 0.0) / (0.5 * STEP_CHECK_COST)) ** 0.125)
+    return int(min(max(m, n + 1), 2 * n))
 
 
 def _doubling_error(a: Problem, b: Problem, z) -> float:

@@ -200,6 +200,16 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
         assert abs(g["value"] - true) < 4 * g["std"], (name, g, true)
     fine = Problem(recording, start, groups)
     assert fine.n_sub > Problem(recording, start, groups, measured_feedback=False).n_sub
+    # RK4's doubling error goes as n⁻⁸: a check at n predicts the error at the refined steps
+    from identification.identify import STEP_CHECK_COST, _doubling_error, finer_steps
+
+    at = {n: Problem(recording, start, groups, n_sub=n) for n in (2, 3, 4, 6)}
+    z0 = jnp.zeros(3)
+    e2, e3 = _doubling_error(at[2], at[4], z0), _doubling_error(at[3], at[6], z0)
+    assert 0.5 < e3 / (e2 * (2 / 3) ** 8) < 2.0, (e2, e3)
+    m = finer_steps(2, e2 * 4.0 * STEP_CHECK_COST / e3)     # an error that needs 3 steps
+    assert m == 3
+    assert finer_steps(5, 1e6) == 10 and finer_steps(5, 0.5 * STEP_CHECK_COST) == 6
 
 
 def test_highpass_removes_slow_wander_and_keeps_white_noise():
