@@ -207,9 +207,12 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
     z0 = jnp.zeros(3)
     e2, e3 = _doubling_error(at[2], at[4], z0), _doubling_error(at[3], at[6], z0)
     assert 0.5 < e3 / (e2 * (2 / 3) ** 8) < 2.0, (e2, e3)
-    m = finer_steps(2, e2 * 4.0 * STEP_CHECK_COST / e3)     # an error that needs 3 steps
-    assert m == 3
-    assert finer_steps(5, 1e6) == 10 and finer_steps(5, 0.5 * STEP_CHECK_COST) == 6
+    # the fewest steps predicted within half the limit, at least one more, at most twice as many
+    half = 0.5 * STEP_CHECK_COST
+    assert finer_steps(5, 0.604) == 6                     # predicted 0.604·(5/6)⁸ = 0.14
+    assert finer_steps(5, half * 1.38 ** 8) == 7
+    assert finer_steps(5, half * 1.41 ** 8) == 8
+    assert finer_steps(5, 1e6) == 10 and finer_steps(5, 0.51 * STEP_CHECK_COST) == 6
 
 
 def test_highpass_removes_slow_wander_and_keeps_white_noise():
