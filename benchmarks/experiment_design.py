@@ -136,7 +136,7 @@ def description_error(tmp: Path, seed: int = 3) -> dict:
     return out
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--rate", type=float, default=1000.0)
@@ -162,13 +162,22 @@ def main(argv=None) -> int:
                          "each truth (CRB with 4x the "
                          "duration, 4x finer encoders, 4x less voltage noise)")
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "experiment_design.json"))
-    a = ap.parse_args(argv)
+    return ap
+
+
+def design_options(a: argparse.Namespace) -> DesignOptions:
+    """The design and recording options of the parsed arguments (a sampled-data PID at the rate)."""
+    return DesignOptions(duration=a.duration, sample_rate=a.rate, controller_period=1.0 / a.rate,
+                         periods=a.periods, iterations=a.iterations,
+                         record=RecordOptions(motor_counts_per_rev=a.motor_counts), highpass_hz=a.highpass)
+
+
+def main(argv=None) -> int:
+    a = parser().parse_args(argv)
     res: dict = {"command": "python benchmarks/experiment_design.py " + " ".join(argv or sys.argv[1:]),
                  "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"}
     shipped = load_params(TRUTH)
-    opts = DesignOptions(duration=a.duration, sample_rate=a.rate, controller_period=1.0 / a.rate,
-                         periods=a.periods, iterations=a.iterations,
-                         record=RecordOptions(motor_counts_per_rev=a.motor_counts), highpass_hz=a.highpass)
+    opts = design_options(a)
     d = design(shipped, opts, progress=True)
     if a.periodic:
         traj = dataclasses.replace(d["trajectory"], drift=None)

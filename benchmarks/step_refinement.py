@@ -20,6 +20,7 @@ baseline's σ.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -65,22 +66,22 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from experiment_design import TRUTH, new_truth, record, start_from
+    from experiment_design import TRUTH, design_options, new_truth, parser, record, start_from
 
-    from identification.optimal_design import DesignOptions, design
-    from identification.synthesis import RecordOptions
+    from identification.optimal_design import design
     from robotau_jax.params import load_params, save_params
 
     shipped = load_params(TRUTH)
-    opts = DesignOptions(duration=30.0, sample_rate=1000.0, controller_period=1e-3, periods=15,
-                         iterations=120, record=RecordOptions(motor_counts_per_rev=8192), repeats=0)
+    # that benchmark's default experiment; its simulated repeats are not needed here
+    opts = dataclasses.replace(design_options(parser().parse_args([])), repeats=0)
     t0 = time.perf_counter()
     exp = design(shipped, opts, progress=False)["experiment"]
     print(f"design: {time.perf_counter() - t0:.0f} s", flush=True)
     res = {"command": "python benchmarks/step_refinement.py " + " ".join(argv or sys.argv[1:]),
            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
            "truths": []}
-    tmp = Path(tempfile.mkdtemp(prefix="robotau-steps-"))
+    tmp_dir = tempfile.TemporaryDirectory(prefix="robotau-steps-")
+    tmp = Path(tmp_dir.name)
     env = dict(os.environ, ROBOTAU_CACHE_DIR="off")
     for k in a.truths:
         p_true = new_truth(shipped, 100 + k)
@@ -108,6 +109,7 @@ def main(argv=None) -> int:
               f"({p['integration']['substeps_per_sample']} steps, {p['iterations']} iterations): "
               f"{entry['ratio']:.2f}x; estimates within {shift:.2f} sigma", flush=True)
     Path(a.json_out).write_text(json.dumps(res, indent=1) + "\n")
+    tmp_dir.cleanup()
     return 0
 
 

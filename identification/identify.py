@@ -172,8 +172,9 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     starts within ×1.5. A sampled-data controller that runs once per sample is replayed on the recorded
     encoders (:func:`identification.replay.reads_recorded_encoders`); a single start of such a
     recording is fitted with the integration steps that a step-doubling check finds enough on
-    the whole recording (:data:`STEP_CHECK_COST`, :func:`finer_steps`), before the fit (at the window's combination, or the
-    start) and again at the estimate; its estimate is then corrected for
+    the whole recording (:data:`STEP_CHECK_COST`, :func:`finer_steps`), before the fit (at the
+    window's combination, or the start) and again at the estimate; its estimate is then
+    corrected for
     the bias the encoders' quantization inside the loop causes, and its σ is the spread of
     ``repeats`` simulated repeats of the experiment (:mod:`identification.repeats`; 0: the
     Gauss–Newton σ and the estimate at the minimum).
@@ -334,9 +335,9 @@ def _start_defaults(rec, prob: Problem, nominal: Params, window_s, n_starts, spr
 # The fixed-step replay's integration error, measured by doubling the steps: ½Σ(Δr)², Δr the
 # change of the noise-scaled simulated signals (RK4: Δr is 15/16 of the n steps' own error e).
 # Above this the steps are refined (finer_steps). An error e biases the estimates by the part
-# of e that lies along the parameters' directions, at most |e| jointly in units of their σ (a belt mode's
-# frequency error looks like its stiffness': most of it does): |e| ≤ 1 here, a bias of at most
-# one σ jointly, on top of the noise's. It is measured before the fits that set the estimate
+# of e that lies along the parameters' directions, at most |e| jointly in units of their σ (a
+# belt mode's frequency error looks like its stiffness': most of it does): |e| ≤ 1 here, a
+# bias of at most one σ jointly, on top of the noise's. It is measured before the fits that set the estimate
 # as well as at the estimate: a fit with too few steps ends where their numerical damping
 # stands in for the belts' damping (a damping group off by a large factor), and the walk from
 # there to the finer steps' minimum, along the valley the damping groups make, takes tens of
