@@ -21,10 +21,11 @@ MODEL = Lagrange()
 P = jax.tree.map(jnp.asarray, R.preset())
 
 
-def _tracking_loss(T, n, adjoint=None, dtmax=None):
-    ts = jnp.linspace(0.0, T, n)
+def _tracking_loss(adjoint=None, dtmax=None):
+    """The bench's tracking error, a function of the parameters and the sample times (an
+    argument, so that one compiled gradient serves every run of the same number of samples)."""
 
-    def loss(p):
+    def loss(p, ts):
         ctrl = S.tracking_controller(p, period=16.0)
         y0 = static_equilibrium(MODEL, p, S.TRACK_Q0)[0]
         tr = simulate(MODEL, p, y0, ts, controller=ctrl, adjoint=adjoint, dtmax=dtmax, max_steps=20_000)
@@ -32,6 +33,10 @@ def _tracking_loss(T, n, adjoint=None, dtmax=None):
         return jnp.mean((tr.ys[:, jnp.array(LINK)] - qref) ** 2)
 
     return loss
+
+
+N_TRACK = 601                                               # samples of every tracking run
+OURS = jax.jit(jax.value_and_grad(_tracking_loss()))
 
 
 def _rel_diff(a, b):
@@ -48,10 +53,9 @@ def _rel_diff(a, b):
 
 def test_closed_loop_gradient_equals_diffrax_reverse_mode_for_every_parameter():
     # adaptive steps, PID in the loop, samples denser than steps in places (dense output)
-    loss_ours = _tracking_loss(0.5, 301)
-    loss_diffrax = _tracking_loss(0.5, 301, adjoint=diffrax.RecursiveCheckpointAdjoint())
-    ours = jax.jit(jax.grad(loss_ours))(P)
-    ref = jax.jit(jax.grad(loss_diffrax))(P)
+    ts = jnp.linspace(0.0, 0.5, N_TRACK)
+    ours = OURS(P, ts)[1]
+    ref = jax.jit(jax.grad(_tracking_loss(adjoint=diffrax.RecursiveCheckpointAdjoint())))(P, ts)
     assert _rel_diff(ours, ref) < 1e-7
     assert sum(abs(float(getattr(ref, n))) > 0 for n in PARAM_NAMES) >= 50
 
@@ -81,7 +85,9 @@ def test_gradient_with_respect_to_the_initial_state_and_under_vmap():
         return jnp.sum(tr.ys[:, jnp.array(LINK)] ** 2)
 
     y0 = initial_state(MODEL, P, link_velocity=(0.1, 0.02, -0.01))
-    g_ours = jax.jit(jax.grad(loss))(y0, P, None)
+    # one compiled gradient in both the state and the parameters serves the vmap check too
+    grad_ours = jax.jit(jax.grad(lambda y0, p: loss(y0, p, None), argnums=(0, 1)))
+    g_ours = grad_ours(y0, P)[0]
     g_ref = jax.jit(jax.grad(loss))(y0, P, diffrax.RecursiveCheckpointAdjoint())
     np.testing.assert_allclose(g_ours, g_ref, rtol=1e-8, atol=1e-12 * float(jnp.max(jnp.abs(g_ref))))
 
@@ -89,9 +95,8 @@ def test_gradient_with_respect_to_the_initial_state_and_under_vmap():
     batch = jax.vmap(lambda s: P.replace(KT2h=P.KT2h * s, c3v=P.c3v * s))(scales)
     grad_p = jax.grad(lambda p: loss(y0, p, None))
     batched = jax.jit(jax.vmap(grad_p))(batch)
-    grad_one = jax.jit(grad_p)
     for k, s in enumerate(scales):
-        one = grad_one(P.replace(KT2h=P.KT2h * s, c3v=P.c3v * s))
+        one = grad_ours(y0, P.replace(KT2h=P.KT2h * s, c3v=P.c3v * s))[1]
         for n in ("KT2h", "c3v", "Jp4h", "m2"):
             np.testing.assert_allclose(getattr(batched, n)[k], getattr(one, n), rtol=1e-9)
 
@@ -99,14 +104,13 @@ def test_gradient_with_respect_to_the_initial_state_and_under_vmap():
 def test_long_run_gradient_matches_finite_differences_only_with_the_stability_cap():
     # 6 s of the bench's tracking task: without the cap the controller steps outside the
     # stability region of the belt modes and the derivative of the solve explodes
-    loss = _tracking_loss(6.0, 601)
-    f = jax.jit(loss)
-    g = jax.jit(jax.grad(loss))(P)
-    g_uncapped = jax.jit(jax.grad(_tracking_loss(6.0, 601, dtmax=jnp.inf)))(P)
+    ts = jnp.linspace(0.0, 6.0, N_TRACK)
+    g = OURS(P, ts)[1]
+    g_uncapped = jax.jit(jax.grad(_tracking_loss(dtmax=jnp.inf)))(P, ts)
     for name in ("c3h", "Jp4h", "m2"):
         v = float(getattr(P, name))
         d = 1e-4 * v
-        fd = float(f(P.replace(**{name: v + d})) - f(P.replace(**{name: v - d}))) / (2 * d)
+        fd = float(OURS(P.replace(**{name: v + d}), ts)[0] - OURS(P.replace(**{name: v - d}), ts)[0]) / (2 * d)
         assert abs(float(getattr(g, name)) - fd) <= 1e-3 * abs(fd), (name, float(getattr(g, name)), fd)
         assert abs(float(getattr(g_uncapped, name))) > 1e3 * abs(fd), name
 

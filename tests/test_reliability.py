@@ -107,7 +107,8 @@ KW = dict(optimizer="lm", max_iter=3, lr=0.05, progress=False,
           callback=None, fingerprint="line")
 
 
-@pytest.mark.parametrize("content", [b"", b"PK\x03\x04trunc", os.urandom(64)])
+@pytest.mark.parametrize("content", [b"", b"PK\x03\x04trunc", np.random.default_rng(7).bytes(64)],
+                         ids=["empty", "truncated zip", "random bytes"])
 def test_corrupt_checkpoint_says_how_to_go_on(tmp_path, content):
     ck = tmp_path / "R.json.ckpt.npz"
     ck.write_bytes(content)
