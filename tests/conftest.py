@@ -13,6 +13,8 @@ from pathlib import Path
 import jax
 import pytest
 
+from identification.cli import compilation_cache
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))   # import bench, numpy_model
 jax.config.update("jax_enable_x64", True)
@@ -20,8 +22,6 @@ jax.config.update("jax_enable_x64", True)
 # the first test, so that tests compiling the same program share it
 os.environ["ROBOTAU_CACHE_DIR"] = tempfile.mkdtemp(prefix="robotau-test-cache-")
 atexit.register(shutil.rmtree, os.environ["ROBOTAU_CACHE_DIR"], True)
-from identification.cli import compilation_cache  # noqa: E402
-
 compilation_cache()
 
 
