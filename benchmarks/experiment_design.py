@@ -76,12 +76,13 @@ def record(p, exp, opts: DesignOptions, seed: int, path: Path):
     return path
 
 
-def limits(p, opts: DesignOptions, exp, names) -> dict:
+def limits(p, opts: DesignOptions, exp, names, only=None) -> dict:
     """The Cramér–Rao relative σ [%] of the groups the designed experiment leaves above 2 %, at
     the design point, as recorded and with one resource changed: the duration ×4 (the
     information of a periodic experiment grows with its periods), encoders 4× finer (motor and
     link; the controller's quantization jitter shrinks with them), ADC noise on the voltages
-    ÷4. From the Fisher matrix split by signal (identification.optimal_design._Design.fisher_blocks)."""
+    ÷4. From the Fisher matrix split by signal (identification.optimal_design._Design.fisher_blocks).
+    ``only``: these groups' rows, whatever their bound."""
     import jax.numpy as jnp
 
     from identification.recording import OUTPUTS, U_COLS
@@ -104,7 +105,7 @@ def limits(p, opts: DesignOptions, exp, names) -> dict:
     cases = {"as designed": base, "duration x4": base / 2.0, "encoders /4": bound(enc=4.0),
              "voltage noise /4": bound(adc_f=0.25), "all three": bound(enc=4.0, adc_f=0.25) / 2.0}
     return {n: {k: float(100 * c[i]) for k, c in cases.items()}
-            for i, n in enumerate(names) if base[i] > TARGET_REL_STD}
+            for i, n in enumerate(names) if (base[i] > TARGET_REL_STD if only is None else n in only)}
 
 
 def description_error(tmp: Path, seed: int = 3) -> dict:

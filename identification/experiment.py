@@ -108,10 +108,7 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
             "highpass_hz": o.highpass_hz,
             "reference": res["trajectory"].to_json(),
             "voltage": None if volt is None else volt.to_json(),
-            "criterion": f"D-optimal, regularised at {100 * TARGET_REL_STD:g} % relative std: "
-                         "maximise sum_i log(lambda_i(F) + 1/s^2), F the Fisher information of the "
-                         "noise-scaled outputs in the log groups (a direction within s counts as "
-                         "log lambda_i, one far short of it hardly at all)",
+            "criterion": _criterion(o.target),
             "limits": {"joint_margin_fraction": o.margin, "max_speed": list(o.max_speed),
                        "voltage_fraction": o.voltage_fraction},
             "feasibility": res["feasibility"],
@@ -122,6 +119,16 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
             "wall_time_s": float(res["wall_s"])}
     write_json(side, meta)
     return path, side
+
+
+def _criterion(target: str | None) -> str:
+    if target is not None:
+        return (f"best for {target} alone: minimise log [(F + I)^-1]_tt, t = {target}, F the Fisher "
+                "information of the noise-scaled outputs in the log groups, the other groups unknown too")
+    return (f"D-optimal, regularised at {100 * TARGET_REL_STD:g} % relative std: "
+            "maximise sum_i log(lambda_i(F) + 1/s^2), F the Fisher information of the "
+            "noise-scaled outputs in the log groups (a direction within s counts as "
+            "log lambda_i, one far short of it hardly at all)")
 
 
 def _pct(x) -> float | None:

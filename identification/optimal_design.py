@@ -32,6 +32,16 @@ shafts' damping c2); the floor takes that weight away from directions far short 
 target. The worst Cramér–Rao bound
 is not differentiable where the worst group changes.
 
+With ``target`` (a group's name) the design is instead the best one for that group alone, the
+other 23 unknown too (Dₛ-optimal for one parameter):
+
+    minimise  ½ log [(F + I)⁻¹]ₜₜ
+
+(t the target group; the identity, a prior of one unit of log value on every group, keeps the
+inverse finite in directions the starting excitation leaves unexcited). Its bound for group t
+is the smallest the rig's limits let the design reach for it: a group short of 2 % there
+is short for every experiment the design can find within those limits.
+
 The design is computed at ``p``, the best estimate so far, and the bound holds there: the
 belts' modes, and where the excitation must put its voltage, move with the arm's parameters.
 
@@ -60,6 +70,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from robotau_jax.drive import motor_to_link_ratio, voltage_limits
 from robotau_jax.equilibrium import hold_voltage
@@ -94,6 +105,7 @@ class DesignOptions:
     voltage: bool = True                          # design a multisine voltage too (sampled-data PID)
     highpass_hz: float | None = None              # the information of residuals high-passed above this
     repeats: int = N_REPEATS                      # simulated repeats for the predicted spread (0: none)
+    target: str | None = None                     # a group's name: the design best for it alone
     seed: int = 0
     record: RecordOptions = field(default_factory=RecordOptions)   # controller gains, sensors, noise
 
@@ -108,6 +120,16 @@ def _fourier(a, b, period, centre, t):
     centre = centre + jnp.sum(b / (k * (2 * jnp.pi / period)), axis=1)
     q, qd = fourier_series(a, b, period, centre, t)
     return q, qd, (a, b, centre)
+
+
+def information(F: Float[Array, "P P"], target: int | None = None) -> Float[Array, ""]:
+    """The design's criterion of a Fisher matrix in the log groups, to be maximised:
+    mean_i log(λᵢ(F) + 1/s²) (s = 2 %), or with ``target`` t, −½ log [(F + I)⁻¹]ₜₜ."""
+    if target is None:
+        lam = jnp.linalg.eigvalsh(F)
+        return jnp.mean(jnp.log(jnp.maximum(lam, 0.0) + 1.0 / TARGET_REL_STD ** 2))
+    e = jnp.zeros(F.shape[0], F.dtype).at[target].set(1.0)
+    return -0.5 * jnp.log(e @ jnp.linalg.solve(F + jnp.eye(F.shape[0], dtype=F.dtype), e))
 
 
 class _Design:
@@ -137,6 +159,11 @@ class _Design:
         self.period = opts.duration / opts.periods
         self.centre = jnp.asarray(WORKSPACE_CENTRE)
         self.groups = tuple(tuple(g) for g in BASE_GROUPS_UNKNOWN)
+        names = [group_name(g) for g in self.groups]
+        if opts.target is not None and opts.target not in names:
+            raise ValueError(f"design: --target {opts.target}: not a base group (one of "
+                             f"{', '.join(names)})")
+        self.target = None if opts.target is None else names.index(opts.target)
         self.lo = np.array([p.theta_min, p.r_min, p.z_min])
         self.hi = np.array([p.theta_max, p.r_max, p.z_max])
         self.freqs = jnp.asarray(Multisine.lines(self.period, opts.sample_rate))
@@ -222,8 +249,7 @@ class _Design:
 
     def objective(self, a, b, v=None):
         F, y = self.fisher(a, b, v)
-        lam = jnp.linalg.eigvalsh(F * self.opts.periods)
-        info = jnp.mean(jnp.log(jnp.maximum(lam, 0.0) + 1.0 / TARGET_REL_STD ** 2))
+        info = information(F * self.opts.periods, self.target)
         return -info + self.penalty(a, b, y), (info, y)
 
     def feasibility(self, a, b, y) -> dict:
@@ -372,4 +398,4 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
             "n_sub": d.n_sub, "wall_s": time.perf_counter() - t0, "options": opts}
 
 
-__all__ = ["DesignOptions", "design", "predicted_spread", "quantization_drift", "recording_options"]
+__all__ = ["DesignOptions", "design", "information", "predicted_spread", "quantization_drift", "recording_options"]

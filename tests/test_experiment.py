@@ -235,6 +235,8 @@ def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
     assert rc == 2 and ".csv" in d["error"]
     rc, d = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "exc.csv"), "--margin", "0.6")
     assert rc == 2 and "--margin" in d["error"]
+    rc, d = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "exc.csv"), "--target", "KT9b")
+    assert rc == 2 and "--target KT9b" in d["error"] and "cmh+c1h" in d["error"]
     lonely = tmp_path / "lonely.csv"
     lonely.write_text("t,theta_ref,r_ref,z_ref\n0,1,0.5,0.5\n")
     rc, d = run_cli("record", "--params", str(TRUTH), "--excitation", str(lonely),
@@ -338,3 +340,27 @@ def test_the_design_predicts_the_repeats_spread_only_for_a_controller_on_the_rec
     assert predicted_spread(p, DesignOptions(controller_period=None), None) is None
     assert predicted_spread(p, DesignOptions(repeats=0), None) is None
     assert predicted_spread(p, DesignOptions(sample_rate=1000.0, controller_period=2.5e-4), None) is None
+
+
+def test_the_design_criterion_and_the_criterion_for_one_group():
+    """The regularised D-criterion is the mean of log(λ + 1/s²); the criterion for one group is
+    the log of the inverse of its Cramér–Rao variance with the others unknown (and a unit prior):
+    information another group's direction shares with it counts, a separate group's does not."""
+    from identification.optimal_design import information
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6))
+    F = A @ A.T * 50.0
+    lam = np.linalg.eigvalsh(F)
+    assert float(information(jnp.asarray(F))) == pytest.approx(np.mean(np.log(lam + 1 / 0.02 ** 2)), rel=1e-12)
+    t = 2
+    var = np.linalg.inv(F + np.eye(6))[t, t]
+    assert float(information(jnp.asarray(F), t)) == pytest.approx(-0.5 * np.log(var), rel=1e-12)
+    # a block-diagonal F: the other block's information leaves the target's criterion unchanged
+    B = np.zeros((6, 6))
+    B[:3, :3], B[3:, 3:] = F[:3, :3], F[3:, 3:]
+    g = np.asarray(jax.grad(lambda M: information(M, 0))(jnp.asarray(B)))
+    assert np.all(np.abs(g[3:, :]) < 1e-15) and np.all(np.abs(g[:, 3:]) < 1e-15)
+    assert g[0, 0] > 0                                       # more of its own information helps
+    # in the same block, information correlated with the target's moves it
+    assert np.abs(g[:3, :3]).min() > 0

@@ -1,0 +1,107 @@
+"""The best experiment for each group the designed experiment leaves short of 2 %: the design
+for that group alone (``robotau design --target GROUP``) at the truth, known here, and what
+stops it.
+
+    python benchmarks/best_designs.py [--case TRUTH:GROUP ...] [--faster 2]
+                                      [--json-out benchmarks/best_designs.json]
+
+TRUTH is ``shipped`` (``data/robotau_synthetic_01_true_params.json``, where the shipped
+experiment is designed) or k, the new truth of ``benchmarks/experiment_design.py`` with numpy
+seed 100 + k. Each case is designed with that benchmark's options (30 s at 1 kHz, 15 periods,
+the sampled PID at 1 ms, 8192-count motor encoders; no simulated repeats), at the case's
+truth, for its group alone (the other 23 unknown too). Reported: its Cramér–Rao bound for the
+group against the designed experiment's there (read from
+``benchmarks/experiment_design_truths.json``), the design's peak speeds and voltages against
+their limits, and its bound with the duration ×4, encoders 4× finer, ADC noise ÷4 (as
+``--limits`` reports them); with ``--faster F`` the same design again with every speed limit
+×F. The defaults are the groups short of 2 % at the shipped truth, and the motors' viscous
+damping at the three new truths where the identification ends with 19 of 24.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import experiment_design as E  # noqa: E402  (sets float64 and the import path)
+import numpy as np  # noqa: E402
+
+from identification.optimal_design import design  # noqa: E402
+
+DEFAULT_CASES = ("shipped:c2b", "shipped:c2h", "shipped:c2v",
+                 "1:cmh+c1h", "1:cmv+c1v", "4:cmh+c1h", "4:cmv+c1v", "9:cmh+c1h", "9:cmv+c1v")
+TRUTHS_JSON = ROOT / "benchmarks" / "experiment_design_truths.json"
+
+
+def designed_bound(truth: str, group: str) -> float | None:
+    """The designed experiment's bound [%] for the group at that truth, from the ten-truth run."""
+    if not TRUTHS_JSON.exists():
+        return None
+    res = json.loads(TRUTHS_JSON.read_text())
+    if truth == "shipped":
+        rows = res.get("limits") or {}
+    else:
+        rows = next((t.get("limits") or {} for t in res["truths"] if t["truth_seed"] == 100 + int(truth)), {})
+    row = rows.get(group)
+    return None if row is None else row["as designed"]
+
+
+def one(p, opts, group: str) -> dict:
+    o = dataclasses.replace(opts, target=group)
+    d = design(p, o, progress=False)
+    i = d["names"].index(group)
+    f = d["feasibility"]
+    return {"wall_s": d["wall_s"], "bound_pct": float(100 * d["after"][i]),
+            "start_bound_pct": float(100 * d["before"][i]),
+            "max_speed": f["max_speed"], "speed_limit": list(o.max_speed),
+            "peak_voltage_fraction": f["peak_voltage_fraction"], "voltage_limit_fraction": o.voltage_fraction,
+            "limits": E.limits(p, o, d["experiment"], d["names"], only=[group])[group],
+            "bound_pct_all": dict(zip(d["names"], (100 * d["after"]).tolist()))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--case", action="append", default=None, metavar="TRUTH:GROUP")
+    ap.add_argument("--faster", type=float, default=None, metavar="F",
+                    help="also design each case with every speed limit x F")
+    ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "best_designs.json"))
+    a = ap.parse_args(argv)
+    cases = a.case or list(DEFAULT_CASES)
+    opts = dataclasses.replace(E.design_options(E.parser().parse_args([])), repeats=0)
+    shipped = E.load_params(E.TRUTH)
+    res = {"command": "python benchmarks/best_designs.py " + " ".join(argv or sys.argv[1:]),
+           "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+           "cases": []}
+    for c in cases:
+        truth, group = c.split(":", 1)
+        p = shipped if truth == "shipped" else E.new_truth(shipped, 100 + int(truth))
+        t0 = time.perf_counter()
+        entry = {"truth": truth if truth == "shipped" else 100 + int(truth), "group": group,
+                 "designed_bound_pct": designed_bound(truth, group), "best": one(p, opts, group)}
+        if a.faster:
+            fast = dataclasses.replace(opts, max_speed=tuple(a.faster * v for v in opts.max_speed))
+            entry["faster"] = {"factor": a.faster, **one(p, fast, group)}
+        res["cases"].append(entry)
+        b = entry["best"]
+        print(f"{c}: designed {entry['designed_bound_pct']} %, best for it {b['bound_pct']:.3g} % "
+              f"(speeds {np.round(b['max_speed'], 3).tolist()}, voltage {np.round(b['peak_voltage_fraction'], 3).tolist()})"
+              + (f", speed limits x{a.faster:g}: {entry['faster']['bound_pct']:.3g} %" if a.faster else "")
+              + f"  [{time.perf_counter() - t0:.0f} s]", flush=True)
+        tmp = Path(a.json_out).with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(res, indent=1, default=float) + "\n")
+        os.replace(tmp, a.json_out)
+    print(f"wrote {a.json_out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
