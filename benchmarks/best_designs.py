@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import experiment_design as E  # noqa: E402  (sets float64 and the import path)
 import numpy as np  # noqa: E402
 
+from identification.experiment import TARGET_REL_STD  # noqa: E402
 from identification.optimal_design import design  # noqa: E402
 
 DEFAULT_CASES = ("shipped:c2b", "shipped:c2h", "shipped:c2v",
@@ -68,6 +69,27 @@ def one(p, opts, group: str) -> dict:
             "bound_pct_all": dict(zip(d["names"], (100 * d["after"]).tolist()))}
 
 
+def table(res: dict) -> str:
+    """The cases as a markdown table: the group's bound [%] in the designed experiment, in the best
+    one for it, with the speed limits ×F, and the best one's with each resource changed; its own
+    drive's peak reference speed and voltage against their limits."""
+    rows = ["| truth | group | designed | best for it | groups within 2 % in it | speed limits ×F "
+            "| duration ×4 | encoders 4× finer | ADC noise ÷4 | all three | its drive's peak speed, voltage |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    fmt = (lambda x: "" if x is None else f"{x:.3g}")
+    for c in res["cases"]:
+        b, j = c["best"], "bhv".index(c["group"][-1])
+        lim = b["limits"]
+        fast = c.get("faster")
+        n = sum(v <= 100 * TARGET_REL_STD for v in b["bound_pct_all"].values())
+        rows.append(f"| {c['truth']} | {c['group']} | {fmt(c['designed_bound_pct'])} | {fmt(b['bound_pct'])} | {n} | "
+                    + ("" if fast is None else f"{fmt(fast['bound_pct'])} (×{fast['factor']:g})")
+                    + f" | {fmt(lim['duration x4'])} | {fmt(lim['encoders /4'])} | {fmt(lim['voltage noise /4'])} | "
+                    f"{fmt(lim['all three'])} | {b['max_speed'][j] / b['speed_limit'][j]:.0%} of its speed limit, "
+                    f"{b['peak_voltage_fraction'][j]:.0%} of Umax |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--case", action="append", default=None, metavar="TRUTH:GROUP")
@@ -99,6 +121,7 @@ def main(argv=None) -> int:
         tmp = Path(a.json_out).with_suffix(".json.tmp")
         tmp.write_text(json.dumps(res, indent=1, default=float) + "\n")
         os.replace(tmp, a.json_out)
+    print(table(res))
     print(f"wrote {a.json_out}")
     return 0
 

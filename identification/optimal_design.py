@@ -39,8 +39,8 @@ other 23 unknown too (Dₛ-optimal for one parameter):
 
 (t the target group; the identity, a prior of one unit of log value on every group, keeps the
 inverse finite in directions the starting excitation leaves unexcited). Its bound for group t
-is the smallest the rig's limits let the design reach for it: a group short of 2 % there
-is short for every experiment the design can find within those limits.
+is the smallest the design finds for it within the rig's limits (a local optimum): what any
+experiment the design can find within those limits leaves of that group.
 
 The design is computed at ``p``, the best estimate so far, and the bound holds there: the
 belts' modes, and where the excitation must put its voltage, move with the arm's parameters.
