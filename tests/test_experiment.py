@@ -364,3 +364,13 @@ def test_the_design_criterion_and_the_criterion_for_one_group():
     assert g[0, 0] > 0                                       # more of its own information helps
     # in the same block, information correlated with the target's moves it
     assert np.abs(g[:3, :3]).min() > 0
+    # the design's objective: the criterion of the whole experiment's information, for its target
+    from types import SimpleNamespace
+
+    from identification.optimal_design import _Design
+
+    stub = SimpleNamespace(fisher=lambda a, b, v: (jnp.asarray(F), None), opts=SimpleNamespace(periods=3),
+                           target=t, penalty=lambda a, b, y: 0.0)
+    val, (info, _) = _Design.objective(stub, None, None)
+    assert float(info) == pytest.approx(float(information(jnp.asarray(3 * F), t)), rel=1e-12)
+    assert float(val) == pytest.approx(-float(info), rel=1e-12)

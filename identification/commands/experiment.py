@@ -109,6 +109,10 @@ def cmd_design(args):
     lines = [f"wrote {csv} and {side}: {args.duration:g} s at {args.rate:g} Hz, {res['wall_s']:.0f} s; "
              f"groups predicted within 2 %: {before} before, {after} after"
              + ("" if rep is None else f" ({obj['identifiable_repeats']} by {args.repeats} simulated repeats)")]
+    if args.target is not None:
+        t = res["names"].index(args.target)
+        lines.append(f"  designed for {args.target} alone: its Cramer-Rao std {100 * res['before'][t]:.3g} % -> "
+                     f"{100 * res['after'][t]:.3g} %")
     for i, (n, b, a) in enumerate(zip(res["names"], res["before"], res["after"])):
         lines.append(f"  {n:12s} Cramer-Rao std {100 * b:10.3g} % -> {100 * a:10.3g} %"
                      + ("" if rep is None else f"; repeats {100 * rep[i]:10.3g} %")
