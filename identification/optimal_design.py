@@ -70,7 +70,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
 
 from robotau_jax.drive import motor_to_link_ratio, voltage_limits
 from robotau_jax.equilibrium import hold_voltage
@@ -122,8 +121,8 @@ def _fourier(a, b, period, centre, t):
     return q, qd, (a, b, centre)
 
 
-def information(F: Float[Array, "P P"], target: int | None = None) -> Float[Array, ""]:
-    """The design's criterion of a Fisher matrix in the log groups, to be maximised:
+def information(F: jax.Array, target: int | None = None) -> jax.Array:
+    """The design's criterion of a ``(P, P)`` Fisher matrix in the log groups, to be maximised:
     mean_i log(λᵢ(F) + 1/s²) (s = 2 %), or with ``target`` t, −½ log [(F + I)⁻¹]ₜₜ."""
     if target is None:
         lam = jnp.linalg.eigvalsh(F)
