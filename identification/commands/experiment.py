@@ -53,7 +53,7 @@ def register(subparsers, parent):
     p.add_argument("--target", default=None, metavar="GROUP",
                    help="design the experiment best for this base group alone (e.g. cmh+c1h), the "
                         "others unknown too, instead of the regularised D-criterion over all 24: the "
-                        "smallest Cramer-Rao bound the limits let any design reach for it")
+                        "smallest Cramer-Rao bound the design finds for it within the limits")
     p.add_argument("--seed", type=O.integer, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_design)
@@ -71,12 +71,6 @@ def cmd_design(args):
         raise CLIError(f"--out {args.out}: expected a .csv path (the sidecar gets the same stem, .json)")
     if args.margin >= 0.5:
         raise CLIError(f"--margin {args.margin:g}: must be below 0.5 (a fraction of each joint's range)")
-    if args.target is not None:
-        from identification.parametrization import BASE_GROUPS_UNKNOWN, group_name
-
-        names = [group_name(g) for g in BASE_GROUPS_UNKNOWN]
-        if args.target not in names:
-            raise CLIError(f"--target {args.target}: not a base group; one of {', '.join(names)}")
     p = load_params(args.params, base=args.preset)
     period = None if args.continuous else (args.controller_period or 1.0 / args.rate)
     samples = args.duration * args.rate
