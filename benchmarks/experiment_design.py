@@ -137,6 +137,76 @@ def description_error(tmp: Path, seed: int = 3) -> dict:
     return out
 
 
+WORDS = {2: "two", 3: "three", 4: "four", 5: "five", 6: "six", 7: "seven", 8: "eight", 9: "nine", 10: "ten"}
+
+
+def _limits_table(rows: dict) -> list[str]:
+    out = ["  | group | as designed | duration ×4 | encoders 4× finer | ADC noise ÷4 | all three |",
+           "  |---|---:|---:|---:|---:|---:|"]
+    keys = ("as designed", "duration x4", "encoders /4", "voltage noise /4", "all three")
+    return out + [f"  | {n} | " + " | ".join(f"{r[k]:.3g}" for k in keys) + " |" for n, r in rows.items()]
+
+
+def truth_report(e: dict) -> str:
+    """One truth's run of the result (``--truths``) as the docs' markdown bullet."""
+    g = e["groups"]
+    ident = e["within_2pct"]
+    worst_pct = max(ident, key=lambda n: abs(g[n]["error_pct"]))
+    worst_sig = max(ident, key=lambda n: abs(g[n]["error_sigma"]))
+    u = e["uncertainty"]
+    s = (f"- truth seed {e['truth_seed']}: {e['identify_wall_s']:.0f} s in all ({e['iterations']} iterations "
+         f"on the whole recording after the window and the first seconds), σ̂ = {e['sigma_hat']:.3f}, "
+         + ("no warning" if not e["warnings"] else "warnings: " + "; ".join(e["warnings"])))
+    if u.get("method") == "simulated repeats":
+        s += (f"; σ from {u['repeats']} simulated repeats ({u['wall_s']:.0f} s; up to "
+              f"{u['max_std_over_gauss_newton']:.2f}× the Gauss–Newton σ, the quantization's bias removed: up to "
+              f"{u['max_bias_in_gauss_newton_sigma']:.2f} Gauss–Newton σ)")
+    belts = [n for n in ("KT1b", "KT1h", "KT1v") if n in g]
+    s += (f"; **{e['n_within_2pct']} of 24 groups** with σ below 2 %, every one within "
+          f"{abs(g[worst_pct]['error_pct']):.2f} % ({worst_pct}) and {abs(g[worst_sig]['error_sigma']):.2f}σ "
+          f"({worst_sig}) of the truth, the first belts {', '.join(belts)} within "
+          + ", ".join(f"{abs(g[n]['error_pct']):.2f} %" for n in belts) + ".")
+    short = [n for n in g if n not in ident]
+    if short:
+        s += " Short of 2 %: " + ", ".join(
+            f"{n} ({g[n]['rel_std_pct']:.3g} %)" if g[n]["rel_std_pct"] is not None else f"{n} (undetermined)"
+            for n in short) + "."
+    for w in e.get("window_redrawn") or []:
+        drives = w["drives"]
+        s += (f" The window redrew drive{'s' if len(drives) > 1 else ''} {', '.join(drives)} ("
+              + ", ".join(f"{x:.1f}" for x in drives.values()) + " standard deviations above its noise) with "
+              f"{w['starts']} starts ({w['placed']} of them with a mode moved to the residual's peak at "
+              + ", ".join(f"{w['residual_peak_hz'][d]:.0f}" for d in drives if d in w["residual_peak_hz"]) + " Hz).")
+    it = e.get("integration")
+    if it:
+        s += (f" Integration: {it['substeps_per_sample']} RK4 steps per sample in the end ("
+              + "; ".join(f"at the {c['at']}, {c['substeps']} → {2 * c['substeps']} steps: "
+                          f"½Σ(Δr)² = {c['doubling_error']:.2g}" for c in it["step_doubling"]) + ").")
+    lim = e.get("limits")
+    if lim is not None:
+        fine = [n for n, r in lim.items() if r["encoders /4"] <= 100 * TARGET_REL_STD]
+        s += (" The experiment's bound at this truth, and what would bring each group the bound puts short "
+              "of 2 % there to 2 %" + (f" (with 4× finer encoders: {', '.join(fine)})" if fine else "") + ":")
+        if lim:
+            s += "\n\n" + "\n".join(_limits_table(lim))
+    return s
+
+
+def truths_report(res: dict) -> str:
+    """The ``--truths`` runs of a result as the docs' markdown: a bullet per truth and the summary."""
+    ts = res["truths"]
+    out = [truth_report(e) for e in ts]
+    worst = max(ts, key=lambda e: e["worst_error_pct"])
+    name = max(worst["within_2pct"], key=lambda n: abs(worst["groups"][n]["error_pct"]))
+    gw = worst["groups"][name]
+    out.append(f"Over the {WORDS.get(len(ts), len(ts))} truths: " + ", ".join(str(e["n_within_2pct"]) for e in ts)
+               + " of 24 groups within 2 % relative σ, in " + ", ".join(f"{e['identify_wall_s']:.0f}" for e in ts)
+               + f" s; every reported group within {worst['worst_error_pct']:.2f} % and "
+               f"{max(e['worst_error_sigma'] for e in ts):.2f}σ of its truth (the largest, {name} at truth seed "
+               f"{worst['truth_seed']}, is {abs(gw['error_sigma']):.2f}σ of its σ of {gw['rel_std_pct']:.2g} %).")
+    return "\n\n".join(out)
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=30.0)
@@ -163,6 +233,8 @@ def parser() -> argparse.ArgumentParser:
                          "each truth (CRB with 4x the "
                          "duration, 4x finer encoders, 4x less voltage noise)")
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "experiment_design.json"))
+    ap.add_argument("--report", default=None, metavar="JSON",
+                    help="print the truths' runs of a result of this benchmark as markdown, and stop")
     return ap
 
 
@@ -175,6 +247,9 @@ def design_options(a: argparse.Namespace) -> DesignOptions:
 
 def main(argv=None) -> int:
     a = parser().parse_args(argv)
+    if a.report:
+        print(truths_report(json.loads(Path(a.report).read_text())))
+        return 0
     res: dict = {"command": "python benchmarks/experiment_design.py " + " ".join(argv or sys.argv[1:]),
                  "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"}
     shipped = load_params(TRUTH)
