@@ -11,8 +11,8 @@ seed 100 + k. Each case is designed with that benchmark's options (30 s at 1 kHz
 the sampled PID at 1 ms, 8192-count motor encoders; no simulated repeats), at the case's
 truth, for its group alone (the other 23 unknown too). Reported: its Cramér–Rao bound for the
 group against the designed experiment's there (read from
-``benchmarks/experiment_design_truths.json``), the design's peak speeds and voltages against
-their limits, and its bound with the duration ×4, encoders 4× finer, ADC noise ÷4 (as
+``benchmarks/experiment_design_truths.json``), the design's peak reference speeds and simulated
+voltages against their limits, and its bound with the duration ×4, encoders 4× finer, ADC noise ÷4 (as
 ``--limits`` reports them); with ``--faster F`` the same design again with every speed limit
 ×F. The defaults are the groups short of 2 % at the shipped truth, and the motors' viscous
 damping at the three new truths where the identification ends with 19 of 24.
@@ -72,9 +72,9 @@ def one(p, opts, group: str) -> dict:
 def table(res: dict) -> str:
     """The cases as a markdown table: the group's bound [%] in the designed experiment, in the best
     one for it, with the speed limits ×F, and the best one's with each resource changed; its own
-    drive's peak reference speed and voltage against their limits."""
+    drive's peak reference speed and simulated voltage against their limits."""
     rows = ["| truth | group | designed | best for it | groups within 2 % in it | speed limits ×F "
-            "| duration ×4 | encoders 4× finer | ADC noise ÷4 | all three | its drive's peak speed, voltage |",
+            "| duration ×4 | encoders 4× finer | ADC noise ÷4 | all three | its drive's peak reference speed, voltage |",
             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     fmt = (lambda x: "" if x is None else f"{x:.3g}")
     for c in res["cases"]:
