@@ -143,16 +143,14 @@ WORDS = {2: "two", 3: "three", 4: "four", 5: "five", 6: "six", 7: "seven", 8: "e
 def _limits_table(rows: dict) -> list[str]:
     out = ["  | group | as designed | duration ×4 | encoders 4× finer | ADC noise ÷4 | all three |",
            "  |---|---:|---:|---:|---:|---:|"]
-    keys = ("as designed", "duration x4", "encoders /4", "voltage noise /4", "all three")
-    return out + [f"  | {n} | " + " | ".join(f"{r[k]:.3g}" for k in keys) + " |" for n, r in rows.items()]
+    # the columns in the order limits() makes them
+    return out + [f"  | {n} | " + " | ".join(f"{x:.3g}" for x in r.values()) + " |" for n, r in rows.items()]
 
 
 def truth_report(e: dict) -> str:
     """One truth's run of the result (``--truths``) as the docs' markdown bullet."""
     g = e["groups"]
     ident = e["within_2pct"]
-    worst_pct = max(ident, key=lambda n: abs(g[n]["error_pct"]))
-    worst_sig = max(ident, key=lambda n: abs(g[n]["error_sigma"]))
     u = e["uncertainty"]
     s = (f"- truth seed {e['truth_seed']}: {e['identify_wall_s']:.0f} s in all ({e['iterations']} iterations "
          f"on the whole recording after the window and the first seconds), σ̂ = {e['sigma_hat']:.3f}, "
@@ -162,9 +160,13 @@ def truth_report(e: dict) -> str:
               f"{u['max_std_over_gauss_newton']:.2f}× the Gauss–Newton σ, the quantization's bias removed: up to "
               f"{u['max_bias_in_gauss_newton_sigma']:.2f} Gauss–Newton σ)")
     belts = [n for n in ("KT1b", "KT1h", "KT1v") if n in g]
-    s += (f"; **{e['n_within_2pct']} of 24 groups** with σ below 2 %, every one within "
-          f"{abs(g[worst_pct]['error_pct']):.2f} % ({worst_pct}) and {abs(g[worst_sig]['error_sigma']):.2f}σ "
-          f"({worst_sig}) of the truth, the first belts {', '.join(belts)} within "
+    s += f"; **{e['n_within_2pct']} of 24 groups** with σ below 2 %"
+    if ident:
+        worst_pct = max(ident, key=lambda n: abs(g[n]["error_pct"]))
+        worst_sig = max(ident, key=lambda n: abs(g[n]["error_sigma"]))
+        s += (f", every one within {abs(g[worst_pct]['error_pct']):.2f} % ({worst_pct}) and "
+              f"{abs(g[worst_sig]['error_sigma']):.2f}σ ({worst_sig}) of the truth")
+    s += (f", the first belts {', '.join(belts)} within "
           + ", ".join(f"{abs(g[n]['error_pct']):.2f} %" for n in belts) + ".")
     short = [n for n in g if n not in ident]
     if short:
@@ -196,13 +198,16 @@ def truths_report(res: dict) -> str:
     """The ``--truths`` runs of a result as the docs' markdown: a bullet per truth and the summary."""
     ts = res["truths"]
     out = [truth_report(e) for e in ts]
-    worst = max(ts, key=lambda e: e["worst_error_pct"])
+    found = [e for e in ts if e["within_2pct"]]
+    if not found:
+        return "\n\n".join(out)
+    worst = max(found, key=lambda e: e["worst_error_pct"])
     name = max(worst["within_2pct"], key=lambda n: abs(worst["groups"][n]["error_pct"]))
     gw = worst["groups"][name]
     out.append(f"Over the {WORDS.get(len(ts), len(ts))} truths: " + ", ".join(str(e["n_within_2pct"]) for e in ts)
                + " of 24 groups within 2 % relative σ, in " + ", ".join(f"{e['identify_wall_s']:.0f}" for e in ts)
                + f" s; every reported group within {worst['worst_error_pct']:.2f} % and "
-               f"{max(e['worst_error_sigma'] for e in ts):.2f}σ of its truth (the largest, {name} at truth seed "
+               f"{max(e['worst_error_sigma'] for e in found):.2f}σ of its truth (the largest, {name} at truth seed "
                f"{worst['truth_seed']}, is {abs(gw['error_sigma']):.2f}σ of its σ of {gw['rel_std_pct']:.2g} %).")
     return "\n\n".join(out)
 
