@@ -212,6 +212,14 @@ def truths_report(res: dict) -> str:
     return "\n\n".join(out)
 
 
+def by_ten(est: np.ndarray, bound: np.ndarray, names, first: int) -> dict:
+    """The spread of ten seeds' log estimates against the bound, for the groups within 2 %."""
+    spread = np.std(est, axis=0, ddof=1)
+    ratio = {n: float(spread[i] / bound[i]) for i, n in enumerate(names) if bound[i] <= TARGET_REL_STD}
+    return {"seeds": f"{first}-{first + len(est) - 1}", "spread_over_crb": ratio,
+            "within_1.5": sum(1 / 1.5 <= r <= 1.5 for r in ratio.values())}
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=30.0)
@@ -351,6 +359,12 @@ def main(argv=None) -> int:
                             "spread_rel_std_pct": dict(zip(names, (100 * spread).tolist())),
                             "within_1.5": all(1 / 1.5 <= r <= 1.5 for r in ratio.values()),
                             "spread_over_identify_std": reported_ratio}
+        if a.seeds >= 20:
+            # the ten-seed check on each disjoint ten: how much of its miss is its own sampling
+            res["crb_check"]["by_ten"] = [by_ten(np.asarray(est)[j:j + 10], bound, names, j)
+                                          for j in range(0, a.seeds - 9, 10)]
+            for t in res["crb_check"]["by_ten"]:
+                print(f"  seeds {t['seeds']}: {t['within_1.5']} of {len(t['spread_over_crb'])} within 1.5", flush=True)
         if expected is not None:
             # the design's own prediction with the quantization inside the loop
             rep_ratio = {n: float(spread[i] / expected[i]) for i, n in enumerate(names)

@@ -1,0 +1,128 @@
+"""Two experiments in sequence: the designed experiment identified at a new truth, then the
+experiment designed at that identification's result for a group it leaves short of 2 %
+(``robotau design --params R.json --target GROUP``), recorded at the same truth and identified
+from the same start.
+
+    python benchmarks/sequential_design.py [--truth 4] [--target cmh+c1h]
+                                           [--json-out benchmarks/sequential_design.json]
+
+TRUTH k is the new truth of ``benchmarks/experiment_design.py`` with numpy seed 100 + k; the
+first experiment, its recording (noise seed 200 + k) and the start (seed 300 + k, every group
+off by a log-uniform factor in [1/3, 3]) are that benchmark's, so its first identification
+repeats that benchmark's for truth k. The second experiment is designed with the same options
+(30 s at 1 kHz, 15 periods, the sampled PID at 1 ms, 8192-count motor encoders) at the first
+identification's estimate, the truth unknown to it; its recording has noise seed 400 + k.
+Reported for each identification: the groups within 2 % relative σ and each one's error
+against its truth; and the Cramér–Rao bound at the truth of the first experiment, the second,
+and the two together (the sum of their Fisher matrices: what one identification of both
+recordings would be bounded by).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import experiment_design as E  # noqa: E402  (sets float64 and the import path)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from identification.experiment import TARGET_REL_STD, crb  # noqa: E402
+from identification.identify import identify  # noqa: E402
+from identification.optimal_design import _Design, design  # noqa: E402
+from robotau_jax.params import load_params  # noqa: E402
+
+
+def fisher(p, opts, exp) -> np.ndarray:
+    """The whole experiment's Fisher matrix in the log groups at ``p``."""
+    dd = _Design(p, opts, np.arange(int(round(opts.duration * opts.sample_rate)) + 1) / opts.sample_rate)
+    v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
+    F, _ = jax.jit(dd.fisher)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
+    return np.asarray(F)
+
+
+def identified(csv: Path, p_true, start, names, out: Path) -> dict:
+    t0 = time.perf_counter()
+    r = identify(csv, estimate="unknown", init=start, out=out, progress=False)
+    wall = time.perf_counter() - t0
+    truth_g = E.group_values(p_true)
+    rows = {}
+    for i, n in enumerate(names):
+        g = r["groups"][n]
+        rows[n] = {"rel_std_pct": g["rel_std_pct"], "error_pct": 100 * (g["value"] / truth_g[i] - 1),
+                   "error_sigma": (g["value"] - truth_g[i]) / g["std"] if g["std"] else None}
+    ident = [n for n in names if rows[n]["rel_std_pct"] is not None
+             and rows[n]["rel_std_pct"] <= 100 * TARGET_REL_STD]
+    return {"identify_wall_s": wall, "iterations": r["iterations"], "sigma_hat": r["fit"]["sigma_hat"],
+            "warnings": r["warnings"], "within_2pct": ident, "n_within_2pct": len(ident),
+            "worst_error_pct": max(abs(rows[n]["error_pct"]) for n in ident) if ident else None,
+            "worst_error_sigma": max(abs(rows[n]["error_sigma"]) for n in ident) if ident else None,
+            "groups": rows}
+
+
+def bound_row(names, F) -> dict:
+    b = 100 * crb(F)
+    return {"n_within_2pct": int(np.sum(b <= 100 * TARGET_REL_STD)),
+            "rel_std_pct": dict(zip(names, b.tolist()))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--truth", type=int, default=4)
+    ap.add_argument("--target", default="cmh+c1h")
+    ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "sequential_design.json"))
+    a = ap.parse_args(argv)
+    k = a.truth
+    # the simulated repeats only predict the designs' spread: not needed here
+    opts = dataclasses.replace(E.design_options(E.parser().parse_args([])), repeats=0)
+    shipped = load_params(E.TRUTH)
+    p_true = E.new_truth(shipped, 100 + k)
+    start = E.start_from(p_true, 300 + k)
+    tmp = Path(tempfile.mkdtemp(prefix="robotau-sequential-"))
+    res = {"command": "python benchmarks/sequential_design.py " + " ".join(argv or sys.argv[1:]),
+           "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+           "truth_seed": 100 + k, "target": a.target}
+
+    d1 = design(shipped, opts, progress=True)
+    names = d1["names"]
+    res["first"] = {"design_wall_s": d1["wall_s"]}
+    csv1 = E.record(p_true, d1["experiment"], opts, seed=200 + k, path=tmp / "rec1.csv")
+    res["first"].update(identified(csv1, p_true, start, names, tmp / "r1.json"))
+    f = res["first"]
+    print(f"first: {f['n_within_2pct']}/24 within 2 %, identify {f['identify_wall_s']:.0f} s", flush=True)
+
+    p_first = load_params(tmp / "r1.json")
+    d2 = design(p_first, dataclasses.replace(opts, target=a.target), progress=True)
+    i = names.index(a.target)
+    res["second"] = {"design_wall_s": d2["wall_s"], "designed_bound_pct_at_estimate": float(100 * d2["after"][i])}
+    csv2 = E.record(p_true, d2["experiment"], opts, seed=400 + k, path=tmp / "rec2.csv")
+    res["second"].update(identified(csv2, p_true, start, names, tmp / "r2.json"))
+    s = res["second"]
+    print(f"second: {s['n_within_2pct']}/24 within 2 %, identify {s['identify_wall_s']:.0f} s", flush=True)
+
+    F1, F2 = fisher(p_true, opts, d1["experiment"]), fisher(p_true, opts, d2["experiment"])
+    res["bound_at_truth"] = {"first": bound_row(names, F1), "second": bound_row(names, F2),
+                             "both": bound_row(names, F1 + F2)}
+    print("bound at the truth, groups within 2 %: " + ", ".join(
+        f"{n} {r['n_within_2pct']}" for n, r in res["bound_at_truth"].items()), flush=True)
+    out = Path(a.json_out)
+    part = out.with_suffix(".json.tmp")
+    part.write_text(json.dumps(res, indent=1, default=float) + "\n")
+    os.replace(part, out)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
