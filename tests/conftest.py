@@ -18,8 +18,9 @@ from identification.cli import compilation_cache
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))   # import bench, numpy_model
 jax.config.update("jax_enable_x64", True)
-# the CLI's persistent compilation cache: one per test session, not the user's, and on from
-# the first test, so that tests compiling the same program share it
+# the CLI's persistent compilation cache: one per test process (each pytest-xdist worker
+# has its own, as JAX writes its entries non-atomically), not the user's, and on from the
+# first test, so that tests compiling the same program share it
 os.environ["ROBOTAU_CACHE_DIR"] = tempfile.mkdtemp(prefix="robotau-test-cache-")
 atexit.register(shutil.rmtree, os.environ["ROBOTAU_CACHE_DIR"], True)
 compilation_cache()
