@@ -15,7 +15,8 @@ the spread of estimates over noise seeds.
    σ.
 3. For the first truth: ``--seeds`` recordings differing only in the noise seed, each
    identified from the truth; the standard deviation of the estimates of every identifiable
-   group against its Cramér–Rao bound at that truth (the ratio should lie in [1/1.5, 1.5]).
+   group against its Cramér–Rao bound at that truth (the ratio should lie in [1/1.5, 1.5]);
+   with 20 seeds or more, the same check on each disjoint ten of them too.
 
 ``--periodic`` runs the same with the designed reference's drift removed, the baseline for what
 the drift does to the simulated repeats' spread.
@@ -220,6 +221,30 @@ def by_ten(est: np.ndarray, bound: np.ndarray, names, first: int) -> dict:
             "within_1.5": sum(1 / 1.5 <= r <= 1.5 for r in ratio.values())}
 
 
+def _ratios(r: dict) -> str:
+    """A ratio set as 'lo–hi, n of N within a factor 1.5 (outside: …), pooled p' (pooled: the
+    root mean square of the ratios)."""
+    v = np.array(list(r.values()))
+    out = {n: x for n, x in r.items() if not 1 / 1.5 <= x <= 1.5}
+    return (f"{v.min():.2f}–{v.max():.2f}, {len(r) - len(out)} of {len(r)} within a factor 1.5"
+            + (" (outside: " + ", ".join(f"{n} {x:.2f}" for n, x in out.items()) + ")" if out else "")
+            + f", pooled {np.sqrt(np.mean(v ** 2)):.2f}")
+
+
+def seeds_report(res: dict) -> str:
+    """The ``--seeds`` check of a result as the docs' paragraph."""
+    c = res["crb_check"]
+    s = (f"Over {c['seeds']} noise seeds the standard deviation of the estimates against the bound: "
+         + _ratios(c["spread_over_crb"]))
+    if "spread_over_repeats" in c:
+        s += "; against the design's simulated repeats: " + _ratios(c["spread_over_repeats"])
+    s += "; against `identify`'s own σ: " + _ratios(c["spread_over_identify_std"]) + "."
+    if c.get("by_ten"):
+        s += (" The check on each disjoint ten of them, the bound against the spread of its ten seeds: "
+              + "; ".join(f"seeds {t['seeds']}: " + _ratios(t["spread_over_crb"]) for t in c["by_ten"]) + ".")
+    return s
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=30.0)
@@ -247,7 +272,8 @@ def parser() -> argparse.ArgumentParser:
                          "duration, 4x finer encoders, 4x less voltage noise)")
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "experiment_design.json"))
     ap.add_argument("--report", default=None, metavar="JSON",
-                    help="print the truths' runs of a result of this benchmark as markdown, and stop")
+                    help="print the truths' runs and the seeds' check of a result of this benchmark as "
+                         "markdown, and stop")
     return ap
 
 
@@ -261,7 +287,9 @@ def design_options(a: argparse.Namespace) -> DesignOptions:
 def main(argv=None) -> int:
     a = parser().parse_args(argv)
     if a.report:
-        print(truths_report(json.loads(Path(a.report).read_text())))
+        r = json.loads(Path(a.report).read_text())
+        print("\n\n".join(([truths_report(r)] if r.get("truths") else [])
+                           + ([seeds_report(r)] if r.get("crb_check") else [])))
         return 0
     res: dict = {"command": "python benchmarks/experiment_design.py " + " ".join(argv or sys.argv[1:]),
                  "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"}
