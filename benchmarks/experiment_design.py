@@ -71,6 +71,29 @@ def start_from(p, seed: int):
     return p.replace(**{n: getattr(p, n) * fk for g, fk in zip(BASE_GROUPS_UNKNOWN, f) for n in g})
 
 
+def scored(out: dict, p_true, names) -> dict:
+    """An identification result (``identify``'s dict) against the truth: every group's σ, its
+    error in % and in σ; the groups within 2 % relative σ, the worst error among them."""
+    truth_g = group_values(p_true)
+    rows = {}
+    for i, n in enumerate(names):
+        g = out["groups"][n]
+        rows[n] = {"rel_std_pct": g["rel_std_pct"], "error_pct": 100 * (g["value"] / truth_g[i] - 1),
+                   "error_sigma": (g["value"] - truth_g[i]) / g["std"] if g["std"] else None,
+                   "gauss_newton_rel_std_pct": g.get("gauss_newton_rel_std_pct"),
+                   "fitted_error_pct": 100 * (g.get("fitted", g["value"]) / truth_g[i] - 1)}
+    ident = [n for n in names if rows[n]["rel_std_pct"] is not None
+             and rows[n]["rel_std_pct"] <= 100 * TARGET_REL_STD]
+    return {"iterations": out["iterations"], "converged": out["converged"], "sigma_hat": out["fit"]["sigma_hat"],
+            "warnings": out["warnings"], "uncertainty": out["uncertainty"],
+            "window_redrawn": (out.get("window_start") or {}).get("redrawn"),
+            "integration": out.get("integration"),
+            "within_2pct": ident, "n_within_2pct": len(ident),
+            "worst_error_pct": max(abs(rows[n]["error_pct"]) for n in ident) if ident else None,
+            "worst_error_sigma": max(abs(rows[n]["error_sigma"]) for n in ident) if ident else None,
+            "groups": rows}
+
+
 def record(p, exp, opts: DesignOptions, seed: int, path: Path):
     cols, meta = synthesize(p, seed=seed, opts=recording_options(opts, exp))
     save_recording(path, cols, meta)
@@ -330,30 +353,12 @@ def main(argv=None) -> int:
                        spread=a.spread,
                        window_s="auto" if a.window is None else (a.window or None), progress=False, highpass_hz=a.highpass)
         wall = time.perf_counter() - t0
-        truth_g = group_values(p_true)
-        rows = {}
-        for i, n in enumerate(names):
-            g = out["groups"][n]
-            err = 100 * (g["value"] / truth_g[i] - 1)
-            z = (g["value"] - truth_g[i]) / g["std"] if g["std"] else None
-            rows[n] = {"rel_std_pct": g["rel_std_pct"], "error_pct": err, "error_sigma": z,
-                       "gauss_newton_rel_std_pct": g.get("gauss_newton_rel_std_pct"),
-                       "fitted_error_pct": 100 * (g.get("fitted", g["value"]) / truth_g[i] - 1)}
-        ident = [n for n in names if rows[n]["rel_std_pct"] is not None and rows[n]["rel_std_pct"] <= 100 * TARGET_REL_STD]
-        entry = {"truth_seed": 100 + k, "identify_wall_s": wall, "iterations": out["iterations"],
-                 "converged": out["converged"], "sigma_hat": out["fit"]["sigma_hat"],
-                 "warnings": out["warnings"], "uncertainty": out["uncertainty"],
-                 "window_redrawn": (out.get("window_start") or {}).get("redrawn"),
-                 "integration": out.get("integration"),
-                 "within_2pct": ident, "n_within_2pct": len(ident),
-                 "worst_error_pct": max(abs(rows[n]["error_pct"]) for n in ident) if ident else None,
-                 "worst_error_sigma": max(abs(rows[n]["error_sigma"]) for n in ident) if ident else None,
-                 "groups": rows}
+        entry = {"truth_seed": 100 + k, "identify_wall_s": wall, **scored(out, p_true, names)}
         if a.limits:
             # the same experiment at this truth: what would bring its short groups to 2 %
             entry["limits"] = limits(p_true, opts, exp, names)
         res["truths"].append(entry)
-        print(f"truth {k}: {len(ident)}/24 within 2 %, worst error {entry['worst_error_pct']:.3g} % / "
+        print(f"truth {k}: {entry['n_within_2pct']}/24 within 2 %, worst error {entry['worst_error_pct']:.3g} % / "
               f"{entry['worst_error_sigma']:.3g} sigma, identify {wall:.0f} s ({out['iterations']} iterations), "
               f"sigma_hat {out['fit']['sigma_hat']:.3f}", flush=True)
         for n, row in entry.get("limits", {}).items():

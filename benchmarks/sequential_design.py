@@ -56,19 +56,7 @@ def identified(csv: Path, p_true, start, names, out: Path) -> dict:
     t0 = time.perf_counter()
     r = identify(csv, estimate="unknown", init=start, out=out, progress=False)
     wall = time.perf_counter() - t0
-    truth_g = E.group_values(p_true)
-    rows = {}
-    for i, n in enumerate(names):
-        g = r["groups"][n]
-        rows[n] = {"rel_std_pct": g["rel_std_pct"], "error_pct": 100 * (g["value"] / truth_g[i] - 1),
-                   "error_sigma": (g["value"] - truth_g[i]) / g["std"] if g["std"] else None}
-    ident = [n for n in names if rows[n]["rel_std_pct"] is not None
-             and rows[n]["rel_std_pct"] <= 100 * TARGET_REL_STD]
-    return {"identify_wall_s": wall, "iterations": r["iterations"], "sigma_hat": r["fit"]["sigma_hat"],
-            "warnings": r["warnings"], "within_2pct": ident, "n_within_2pct": len(ident),
-            "worst_error_pct": max(abs(rows[n]["error_pct"]) for n in ident) if ident else None,
-            "worst_error_sigma": max(abs(rows[n]["error_sigma"]) for n in ident) if ident else None,
-            "groups": rows}
+    return {"identify_wall_s": wall, **E.scored(r, p_true, names)}
 
 
 def bound_row(names, F) -> dict:
