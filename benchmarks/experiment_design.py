@@ -236,6 +236,57 @@ def truths_report(res: dict) -> str:
     return "\n\n".join(out)
 
 
+def crb_check(p_true, opts: DesignOptions, exp, names, seeds: int, tmp: Path, first_seed: int,
+              highpass_hz: float | None = None) -> dict:
+    """``seeds`` recordings of ``exp`` at ``p_true`` differing only in the noise seed (from
+    ``first_seed``), each identified from the truth with one start: the standard deviation of
+    the log estimates against the Cramér–Rao bound at the truth, against the design's simulated
+    repeats (``opts.repeats``) and against ``identify``'s own σ; with 20 seeds or more, the
+    bound's check on each disjoint ten too."""
+    import jax.numpy as jnp
+
+    dd = _Design(p_true, opts, np.arange(int(round(opts.duration * opts.sample_rate)) + 1) / opts.sample_rate)
+    v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
+    F, _ = jax.jit(dd.fisher)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
+    bound = crb(np.asarray(F))
+    t_rep = time.perf_counter()
+    expected = predicted_spread(p_true, opts, exp)
+    t_rep = time.perf_counter() - t_rep
+    est, reported = [], []
+    for s in range(seeds):
+        csv = record(p_true, exp, opts, seed=first_seed + s, path=tmp / f"seed{s}.csv")
+        out = identify(csv, estimate="unknown", init=p_true, n_starts=1, progress=False, highpass_hz=highpass_hz)
+        est.append([math.log(out["groups"][n]["value"]) for n in names])
+        reported.append([out["groups"][n]["rel_std_pct"] or math.inf for n in names])
+        print(f"seed {s}: {out['iterations']} iterations", flush=True)
+    spread = np.std(np.asarray(est), axis=0, ddof=1)
+    ratio = {n: float(spread[i] / bound[i]) for i, n in enumerate(names) if bound[i] <= TARGET_REL_STD}
+    # identify's own σ (the mean over the seeds) against the same spread
+    sig = np.mean(np.asarray(reported), axis=0) / 100
+    reported_ratio = {n: float(spread[i] / sig[i]) for i, n in enumerate(names) if sig[i] <= TARGET_REL_STD}
+    res = {"seeds": seeds, "spread_over_crb": ratio,
+           "crb_rel_std_pct": dict(zip(names, (100 * bound).tolist())),
+           "spread_rel_std_pct": dict(zip(names, (100 * spread).tolist())),
+           "within_1.5": all(1 / 1.5 <= r <= 1.5 for r in ratio.values()),
+           "spread_over_identify_std": reported_ratio}
+    if seeds >= 20:
+        # the ten-seed check on each disjoint ten: how much of its miss is its own sampling
+        res["by_ten"] = [by_ten(np.asarray(est)[j:j + 10], bound, names, j) for j in range(0, seeds - 9, 10)]
+        for t in res["by_ten"]:
+            print(f"  seeds {t['seeds']}: {t['within_1.5']} of {len(t['spread_over_crb'])} within 1.5", flush=True)
+    if expected is not None:
+        # the design's own prediction with the quantization inside the loop
+        rep_ratio = {n: float(spread[i] / expected[i]) for i, n in enumerate(names) if expected[i] <= TARGET_REL_STD}
+        res.update({"repeats_rel_std_pct": dict(zip(names, (100 * expected).tolist())),
+                    "spread_over_repeats": rep_ratio, "repeats_wall_s": t_rep})
+        print(f"spread/predicted (simulated repeats) in [{min(rep_ratio.values()):.2f}, "
+              f"{max(rep_ratio.values()):.2f}] over {len(rep_ratio)} groups", flush=True)
+    print(f"CRB check: spread/CRB in [{min(ratio.values()):.2f}, {max(ratio.values()):.2f}] over "
+          f"{len(ratio)} groups; spread/identify's sigma in [{min(reported_ratio.values()):.2f}, "
+          f"{max(reported_ratio.values()):.2f}] over {len(reported_ratio)}", flush=True)
+    return res
+
+
 def by_ten(est: np.ndarray, bound: np.ndarray, names, first: int) -> dict:
     """The spread of ten seeds' log estimates against the bound, for the groups within 2 %."""
     spread = np.std(est, axis=0, ddof=1)
@@ -364,51 +415,8 @@ def main(argv=None) -> int:
         for n, row in entry.get("limits", {}).items():
             print(f"  limit {n:10s} " + "  ".join(f"{k} {v:.3g} %" for k, v in row.items()), flush=True)
     if a.seeds > 1:
-        p_true = new_truth(shipped, 100)
-        dd = _Design(p_true, opts, np.arange(int(round(a.duration * a.rate)) + 1) / a.rate)
-        import jax.numpy as jnp
-
-        v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
-        F, _ = jax.jit(dd.fisher)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
-        bound = crb(np.asarray(F))
-        t_rep = time.perf_counter()
-        expected = predicted_spread(p_true, opts, exp)
-        t_rep = time.perf_counter() - t_rep
-        est, reported = [], []
-        for s in range(a.seeds):
-            csv = record(p_true, exp, opts, seed=500 + s, path=tmp / f"seed{s}.csv")
-            out = identify(csv, estimate="unknown", init=p_true, n_starts=1, progress=False,
-                           highpass_hz=a.highpass)
-            est.append([math.log(out["groups"][n]["value"]) for n in names])
-            reported.append([out["groups"][n]["rel_std_pct"] or math.inf for n in names])
-            print(f"seed {s}: {out['iterations']} iterations", flush=True)
-        spread = np.std(np.asarray(est), axis=0, ddof=1)
-        ratio = {n: float(spread[i] / bound[i]) for i, n in enumerate(names) if bound[i] <= TARGET_REL_STD}
-        # identify's own σ (the mean over the seeds) against the same spread
-        sig = np.mean(np.asarray(reported), axis=0) / 100
-        reported_ratio = {n: float(spread[i] / sig[i]) for i, n in enumerate(names) if sig[i] <= TARGET_REL_STD}
-        res["crb_check"] = {"seeds": a.seeds, "spread_over_crb": ratio,
-                            "crb_rel_std_pct": dict(zip(names, (100 * bound).tolist())),
-                            "spread_rel_std_pct": dict(zip(names, (100 * spread).tolist())),
-                            "within_1.5": all(1 / 1.5 <= r <= 1.5 for r in ratio.values()),
-                            "spread_over_identify_std": reported_ratio}
-        if a.seeds >= 20:
-            # the ten-seed check on each disjoint ten: how much of its miss is its own sampling
-            res["crb_check"]["by_ten"] = [by_ten(np.asarray(est)[j:j + 10], bound, names, j)
-                                          for j in range(0, a.seeds - 9, 10)]
-            for t in res["crb_check"]["by_ten"]:
-                print(f"  seeds {t['seeds']}: {t['within_1.5']} of {len(t['spread_over_crb'])} within 1.5", flush=True)
-        if expected is not None:
-            # the design's own prediction with the quantization inside the loop
-            rep_ratio = {n: float(spread[i] / expected[i]) for i, n in enumerate(names)
-                         if expected[i] <= TARGET_REL_STD}
-            res["crb_check"].update({"repeats_rel_std_pct": dict(zip(names, (100 * expected).tolist())),
-                                     "spread_over_repeats": rep_ratio, "repeats_wall_s": t_rep})
-            print(f"spread/predicted (simulated repeats) in [{min(rep_ratio.values()):.2f}, "
-                  f"{max(rep_ratio.values()):.2f}] over {len(rep_ratio)} groups", flush=True)
-        print(f"CRB check: spread/CRB in [{min(ratio.values()):.2f}, {max(ratio.values()):.2f}] over "
-              f"{len(ratio)} groups; spread/identify's sigma in [{min(reported_ratio.values()):.2f}, "
-              f"{max(reported_ratio.values()):.2f}] over {len(reported_ratio)}", flush=True)
+        res["crb_check"] = crb_check(new_truth(shipped, 100), opts, exp, names, a.seeds, tmp,
+                                     first_seed=500, highpass_hz=a.highpass)
     if a.description_error:
         res["description_error"] = description_error(tmp)
         print("sigma_hat at the truth, sampled-data recording described as "

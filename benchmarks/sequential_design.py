@@ -3,7 +3,7 @@ experiment designed at that identification's result for a group it leaves short 
 (``robotau design --params R.json --target GROUP``), recorded at the same truth and identified
 from the same start.
 
-    python benchmarks/sequential_design.py [--truth 4] [--target cmh+c1h]
+    python benchmarks/sequential_design.py [--truth 4] [--target cmh+c1h] [--seeds N]
                                            [--json-out benchmarks/sequential_design.json]
 
 TRUTH k is the new truth of ``benchmarks/experiment_design.py`` with numpy seed 100 + k; the
@@ -15,7 +15,9 @@ identification's estimate, the truth unknown to it; its recording has noise seed
 Reported for each identification: the groups within 2 % relative σ and each one's error
 against its truth; and the Cramér–Rao bound at the truth of the first experiment, the second,
 and the two together (the sum of their Fisher matrices: what one identification of both
-recordings would be bounded by).
+recordings would be bounded by). ``--seeds N``: N more recordings of the second experiment
+(noise seeds 600 + i), each identified from the truth: their spread against its bound, the
+design's simulated repeats and ``identify``'s own σ (``experiment_design.crb_check``).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ import numpy as np  # noqa: E402
 
 from identification.experiment import TARGET_REL_STD, crb  # noqa: E402
 from identification.identify import identify  # noqa: E402
-from identification.optimal_design import _Design, design  # noqa: E402
+from identification.optimal_design import DesignOptions, _Design, design  # noqa: E402
 from robotau_jax.params import load_params  # noqa: E402
 
 
@@ -69,6 +71,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--truth", type=int, default=4)
     ap.add_argument("--target", default="cmh+c1h")
+    ap.add_argument("--seeds", type=int, default=0)
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "sequential_design.json"))
     a = ap.parse_args(argv)
     k = a.truth
@@ -104,6 +107,9 @@ def main(argv=None) -> int:
                              "both": bound_row(names, F1 + F2)}
     print("bound at the truth, groups within 2 %: " + ", ".join(
         f"{n} {r['n_within_2pct']}" for n, r in res["bound_at_truth"].items()), flush=True)
+    if a.seeds > 1:
+        res["second"]["crb_check"] = E.crb_check(p_true, dataclasses.replace(opts, repeats=DesignOptions().repeats),
+                                                 d2["experiment"], names, a.seeds, tmp, first_seed=600)
     out = Path(a.json_out)
     part = out.with_suffix(".json.tmp")
     part.write_text(json.dumps(res, indent=1, default=float) + "\n")
