@@ -236,6 +236,16 @@ def truths_report(res: dict) -> str:
     return "\n\n".join(out)
 
 
+def fisher(p, opts: DesignOptions, exp) -> np.ndarray:
+    """The whole experiment's Fisher matrix in the log groups at ``p``."""
+    import jax.numpy as jnp
+
+    dd = _Design(p, opts, np.arange(int(round(opts.duration * opts.sample_rate)) + 1) / opts.sample_rate)
+    v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
+    F, _ = jax.jit(dd.fisher)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
+    return np.asarray(F)
+
+
 def crb_check(p_true, opts: DesignOptions, exp, names, seeds: int, tmp: Path, first_seed: int,
               highpass_hz: float | None = None) -> dict:
     """``seeds`` recordings of ``exp`` at ``p_true`` differing only in the noise seed (from
@@ -243,12 +253,7 @@ def crb_check(p_true, opts: DesignOptions, exp, names, seeds: int, tmp: Path, fi
     the log estimates against the Cramér–Rao bound at the truth, against the design's simulated
     repeats (``opts.repeats``) and against ``identify``'s own σ; with 20 seeds or more, the
     bound's check on each disjoint ten too."""
-    import jax.numpy as jnp
-
-    dd = _Design(p_true, opts, np.arange(int(round(opts.duration * opts.sample_rate)) + 1) / opts.sample_rate)
-    v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
-    F, _ = jax.jit(dd.fisher)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
-    bound = crb(np.asarray(F))
+    bound = crb(fisher(p_true, opts, exp))
     t_rep = time.perf_counter()
     expected = predicted_spread(p_true, opts, exp)
     t_rep = time.perf_counter() - t_rep

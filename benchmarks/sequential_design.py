@@ -36,22 +36,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import experiment_design as E  # noqa: E402  (sets float64 and the import path)
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from identification.experiment import TARGET_REL_STD, crb  # noqa: E402
 from identification.identify import identify  # noqa: E402
-from identification.optimal_design import DesignOptions, _Design, design  # noqa: E402
+from identification.optimal_design import DesignOptions, design  # noqa: E402
 from robotau_jax.params import load_params  # noqa: E402
-
-
-def fisher(p, opts, exp) -> np.ndarray:
-    """The whole experiment's Fisher matrix in the log groups at ``p``."""
-    dd = _Design(p, opts, np.arange(int(round(opts.duration * opts.sample_rate)) + 1) / opts.sample_rate)
-    v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
-    F, _ = jax.jit(dd.fisher)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
-    return np.asarray(F)
 
 
 def identified(csv: Path, p_true, start, names, out: Path) -> dict:
@@ -102,7 +92,7 @@ def main(argv=None) -> int:
     s = res["second"]
     print(f"second: {s['n_within_2pct']}/24 within 2 %, identify {s['identify_wall_s']:.0f} s", flush=True)
 
-    F1, F2 = fisher(p_true, opts, d1["experiment"]), fisher(p_true, opts, d2["experiment"])
+    F1, F2 = E.fisher(p_true, opts, d1["experiment"]), E.fisher(p_true, opts, d2["experiment"])
     res["bound_at_truth"] = {"first": bound_row(names, F1), "second": bound_row(names, F2),
                              "both": bound_row(names, F1 + F2)}
     print("bound at the truth, groups within 2 %: " + ", ".join(
