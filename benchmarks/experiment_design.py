@@ -100,6 +100,22 @@ def record(p, exp, opts: DesignOptions, seed: int, path: Path):
     return path
 
 
+def _whole(p, opts: DesignOptions, exp):
+    """The design's model over the whole recorded experiment at ``p``, and the experiment's
+    design variables as its Fisher functions take them."""
+    import jax.numpy as jnp
+
+    dd = _Design(p, opts, np.arange(int(round(opts.duration * opts.sample_rate)) + 1) / opts.sample_rate)
+    v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
+    return dd, (jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
+
+
+def fisher(p, opts: DesignOptions, exp) -> np.ndarray:
+    """The whole experiment's Fisher matrix in the log groups at ``p``."""
+    dd, x = _whole(p, opts, exp)
+    return np.asarray(jax.jit(dd.fisher)(*x)[0])
+
+
 def limits(p, opts: DesignOptions, exp, names, only=None) -> dict:
     """The Cramér–Rao relative σ [%] of the groups the designed experiment leaves above 2 %, at
     the design point, as recorded and with one resource changed: the duration ×4 (the
@@ -107,13 +123,10 @@ def limits(p, opts: DesignOptions, exp, names, only=None) -> dict:
     link; the controller's quantization jitter shrinks with them), ADC noise on the voltages
     ÷4. From the Fisher matrix split by signal (identification.optimal_design._Design.fisher_blocks).
     ``only``: these groups' rows, whatever their bound."""
-    import jax.numpy as jnp
-
     from identification.recording import OUTPUTS, U_COLS
 
-    dd = _Design(p, opts, np.arange(int(round(opts.duration * opts.sample_rate)) + 1) / opts.sample_rate)
-    v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
-    B = np.asarray(jax.jit(dd.fisher_blocks)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v))
+    dd, x = _whole(p, opts, exp)
+    B = np.asarray(jax.jit(dd.fisher_blocks)(*x))
     sig = np.asarray(dd.sigma)
     adc = opts.record.voltage_noise_std
     jitter = np.array([max(sig[OUTPUTS.index(c)] ** 2 - adc ** 2, 0.0) for c in U_COLS])
@@ -236,16 +249,6 @@ def truths_report(res: dict) -> str:
     return "\n\n".join(out)
 
 
-def fisher(p, opts: DesignOptions, exp) -> np.ndarray:
-    """The whole experiment's Fisher matrix in the log groups at ``p``."""
-    import jax.numpy as jnp
-
-    dd = _Design(p, opts, np.arange(int(round(opts.duration * opts.sample_rate)) + 1) / opts.sample_rate)
-    v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
-    F, _ = jax.jit(dd.fisher)(jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
-    return np.asarray(F)
-
-
 def crb_check(p_true, opts: DesignOptions, exp, names, seeds: int, tmp: Path, first_seed: int,
               highpass_hz: float | None = None) -> dict:
     """``seeds`` recordings of ``exp`` at ``p_true`` differing only in the noise seed (from
@@ -265,10 +268,9 @@ def crb_check(p_true, opts: DesignOptions, exp, names, seeds: int, tmp: Path, fi
         reported.append([out["groups"][n]["rel_std_pct"] or math.inf for n in names])
         print(f"seed {s}: {out['iterations']} iterations", flush=True)
     spread = np.std(np.asarray(est), axis=0, ddof=1)
-    ratio = {n: float(spread[i] / bound[i]) for i, n in enumerate(names) if bound[i] <= TARGET_REL_STD}
+    ratio = _over(spread, bound, names)
     # identify's own σ (the mean over the seeds) against the same spread
-    sig = np.mean(np.asarray(reported), axis=0) / 100
-    reported_ratio = {n: float(spread[i] / sig[i]) for i, n in enumerate(names) if sig[i] <= TARGET_REL_STD}
+    reported_ratio = _over(spread, np.mean(np.asarray(reported), axis=0) / 100, names)
     res = {"seeds": seeds, "spread_over_crb": ratio,
            "crb_rel_std_pct": dict(zip(names, (100 * bound).tolist())),
            "spread_rel_std_pct": dict(zip(names, (100 * spread).tolist())),
@@ -281,7 +283,7 @@ def crb_check(p_true, opts: DesignOptions, exp, names, seeds: int, tmp: Path, fi
             print(f"  seeds {t['seeds']}: {t['within_1.5']} of {len(t['spread_over_crb'])} within 1.5", flush=True)
     if expected is not None:
         # the design's own prediction with the quantization inside the loop
-        rep_ratio = {n: float(spread[i] / expected[i]) for i, n in enumerate(names) if expected[i] <= TARGET_REL_STD}
+        rep_ratio = _over(spread, expected, names)
         res.update({"repeats_rel_std_pct": dict(zip(names, (100 * expected).tolist())),
                     "spread_over_repeats": rep_ratio, "repeats_wall_s": t_rep})
         print(f"spread/predicted (simulated repeats) in [{min(rep_ratio.values()):.2f}, "
@@ -292,10 +294,14 @@ def crb_check(p_true, opts: DesignOptions, exp, names, seeds: int, tmp: Path, fi
     return res
 
 
+def _over(spread: np.ndarray, ref: np.ndarray, names) -> dict:
+    """``spread / ref`` for the groups that ``ref`` (a predicted relative σ) puts within 2 %."""
+    return {n: float(spread[i] / ref[i]) for i, n in enumerate(names) if ref[i] <= TARGET_REL_STD}
+
+
 def by_ten(est: np.ndarray, bound: np.ndarray, names, first: int) -> dict:
     """The spread of ten seeds' log estimates against the bound, for the groups within 2 %."""
-    spread = np.std(est, axis=0, ddof=1)
-    ratio = {n: float(spread[i] / bound[i]) for i, n in enumerate(names) if bound[i] <= TARGET_REL_STD}
+    ratio = _over(np.std(est, axis=0, ddof=1), bound, names)
     return {"seeds": f"{first}-{first + len(est) - 1}", "spread_over_crb": ratio,
             "within_1.5": sum(1 / 1.5 <= r <= 1.5 for r in ratio.values())}
 
