@@ -13,7 +13,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from .io import DataError, check_outputs, read_json, write_json, write_table
+from .io import DataError, check_outputs, read_json, read_table, write_json, write_table
 from .recording import EXC_COLS, REF_COLS, vec3
 from .synthesis import FourierTrajectory
 
@@ -137,7 +137,12 @@ def _pct(x) -> float | None:
 
 def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
     """The designed reference of ``EXC.csv``'s sidecar, as a trajectory ``record`` evaluates at
-    any rate, and the sidecar."""
+    any rate, and the sidecar.
+
+    The series in the sidecar is what ``record`` replays; ``EXC.csv`` is what a real controller
+    replays. The two must describe the same experiment: the CSV is read (columns, numbers,
+    time) and compared with the series at its own time stamps (:func:`_check_agrees`), so that
+    an edited CSV is not silently replaced by the sidecar's series."""
     path = Path(path)
     side = path.with_suffix(".json")
     if not side.is_file():
@@ -170,7 +175,52 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
         F = volt.freqs.shape
         if volt.freqs.ndim != 1 or volt.phases.shape != (3,) + F or volt.amplitudes.shape != (3,) + F:
             raise DataError(f"{side}: 'voltage' has the wrong shape: phases and amplitudes must be 3 x F")
-    return Experiment(FourierTrajectory(a, b, period, centre, drift), volt), meta
+        _finite(side, "voltage", freqs_hz=volt.freqs, phases=volt.phases, amplitudes_v=volt.amplitudes)
+    _finite(side, "reference", a=a, b=b, period_s=period, centre=centre,
+            **({} if drift is None else {"drift_per_s": drift}))
+    exp = Experiment(FourierTrajectory(a, b, period, centre, drift), volt)
+    _check_agrees(path, side, exp, meta)
+    return exp, meta
+
+
+# The CSV holds 10 significant digits (write_table): a value that differs from the series by
+# more than this (relative to the column's scale) was not written from it
+AGREE_RTOL = 1e-7
+
+
+def _finite(side: Path, what: str, **arrays) -> None:
+    for k, v in arrays.items():
+        if not np.all(np.isfinite(np.asarray(v, float))):
+            raise DataError(f"{side}: '{what}.{k}' holds NaN or inf")
+
+
+def _check_agrees(path: Path, side: Path, exp: Experiment, meta: dict) -> None:
+    """``EXC.csv`` has the experiment's time grid (``duration_s`` at ``sample_rate_hz``) and its
+    columns equal the sidecar's series there (within :data:`AGREE_RTOL` of each column's range)."""
+    cols = EXC_COLS if exp.voltage is not None else ()
+    tab = read_table(path, required=("t",) + REF_COLS + cols, allow_other=False)
+    t = tab["t"]
+    fs, dur = float(meta["sample_rate_hz"]), float(meta["duration_s"])
+    n = int(round(dur * fs)) + 1
+    grid = np.arange(n) / fs
+    if t.size != n or np.max(np.abs(t - grid)) > 1e-6 / fs:
+        raise DataError(f"{path}: its time column is not the {dur:g} s at {fs:g} Hz ({n} samples from "
+                        f"t = 0) that its sidecar {side.name} states ({t.size} samples, "
+                        f"t = {t[0]:.6g} to {t[-1]:.6g} s)")
+    q, _ = exp.reference(t)
+    want = {c: q[:, k] for k, c in enumerate(REF_COLS)}
+    if exp.voltage is not None:
+        u = exp.voltage(t)
+        want.update({c: u[:, k] for k, c in enumerate(EXC_COLS)})
+    for c, w in want.items():
+        scale = max(float(np.max(np.abs(w))), 1e-12)
+        d = np.abs(tab[c] - w)
+        k = int(np.argmax(d))
+        if d[k] > AGREE_RTOL * scale:
+            raise DataError(f"{path}: column {c!r} at row {k + 2} (t = {t[k]:.6g} s) is {tab[c][k]:.10g} "
+                            f"but the series in its sidecar {side.name} gives {w[k]:.10g}: the CSV and its "
+                            "sidecar describe different experiments (record replays the sidecar's series; "
+                            "write both with robotau design)")
 
 
 __all__ = ["EXPERIMENT_FORMAT", "Experiment", "Multisine", "TARGET_REL_STD", "crb", "load_experiment",

@@ -255,6 +255,31 @@ def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
                       "centre": [0.0, 0.3, 0.3], "drift_per_s": [1e-6, 2e-6]}}))
     rc, d = run_cli("record", "--params", str(TRUTH), "--excitation", str(bad), "--out", str(tmp_path / "r2.csv"))
     assert rc == 2 and "drift_per_s" in d["error"] and "bad.json" in d["error"]
+    # the CSV a controller replays and the series record replays must be the same experiment
+    from identification.experiment import load_experiment
+    from identification.synthesis import FourierTrajectory
+
+    series = {"a": [[0.3, -0.3], [0.1, -0.1], [0.05, -0.05]], "b": [[0.0, 0.0]] * 3, "period_s": 1.0,
+              "centre": [1.5, 0.45, 0.5]}
+    meta = {"format": "robotau-experiment/1", "duration_s": 1.0, "sample_rate_hz": 1000.0, "reference": series}
+    bad.with_suffix(".json").write_text(json.dumps(meta))
+    t = np.arange(1001) / 1000.0
+    q, _ = FourierTrajectory(np.array(series["a"]), np.array(series["b"]), 1.0, np.array(series["centre"]))(t)
+    rows = ["t,theta_ref,r_ref,z_ref"] + [f"{a:.10g},{b:.10g},{c:.10g},{e:.10g}" for a, (b, c, e) in zip(t, q)]
+    bad.write_text("\n".join(rows) + "\n")
+    assert load_experiment(bad)[0].reference.period == 1.0
+    edited = rows.copy()
+    edited[501] = f"{t[500]:.10g},{q[500, 0]:.10g},{q[500, 1] + 1e-3:.10g},{q[500, 2]:.10g}"
+    bad.write_text("\n".join(edited) + "\n")
+    rc, d = run_cli("record", "--params", str(TRUTH), "--excitation", str(bad), "--out", str(tmp_path / "r2.csv"))
+    assert rc == 2 and "'r_ref'" in d["error"] and "row 502" in d["error"] and "bad.csv" in d["error"]
+    bad.write_text("\n".join(rows[:-1]) + "\n")
+    rc, d = run_cli("record", "--params", str(TRUTH), "--excitation", str(bad), "--out", str(tmp_path / "r2.csv"))
+    assert rc == 2 and "time column" in d["error"] and "1001 samples" in d["error"]
+    bad.write_text("\n".join(rows) + "\n")
+    bad.with_suffix(".json").write_text(json.dumps(meta).replace("-0.3", "NaN"))
+    rc, d = run_cli("record", "--params", str(TRUTH), "--excitation", str(bad), "--out", str(tmp_path / "r2.csv"))
+    assert rc == 2 and "bad.json" in d["error"]
     rc, d = run_cli("record", "--params", str(TRUTH), "--rate", "1000", "--controller-period", "0.0003",
                     "--out", str(tmp_path / "rec.csv"))
     assert rc == 2 and "must divide" in d["error"]

@@ -135,9 +135,10 @@ def cmd_record(args):
     obj = {"recording": str(csv), "sidecar": str(side), "n_samples": int(len(cols["t"])),
            "sample_rate_hz": meta["sample_rate_hz"], "duration_s": float(cols["t"][-1]),
            "excitation_cond": sel.get("cond"), "saturated_fraction": sel["saturated_fraction"], "synthetic": True}
+    how = (f"the experiment of {args.excitation}" if exc is not None
+           else f"excitation condition number {sel.get('cond', float('nan')):.3g}")
     emit(args, obj, f"wrote {csv} and {side}: {obj['n_samples']} samples at {meta['sample_rate_hz']:g} Hz, "
-                    f"excitation condition number {sel.get('cond', float('nan')):.3g}, saturated {100 * sel['saturated_fraction']:.1f} % "
-                    "of the samples (SYNTHETIC)")
+                    f"{how}, saturated {100 * sel['saturated_fraction']:.1f} % of the samples (SYNTHETIC)")
     return 0
 
 
