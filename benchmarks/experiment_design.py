@@ -101,19 +101,21 @@ def record(p, exp, opts: DesignOptions, seed: int, path: Path):
 
 
 def _whole(p, opts: DesignOptions, exp):
-    """The design's model over the whole recorded experiment at ``p``, and the experiment's
-    design variables as its Fisher functions take them."""
+    """The design's model over the whole recorded experiment at ``p`` (its integration steps
+    checked as the design checks them), the experiment's design variables as its Fisher
+    functions take them, and its Fisher matrix."""
     import jax.numpy as jnp
 
     dd = _Design(p, opts, np.arange(int(round(opts.duration * opts.sample_rate)) + 1) / opts.sample_rate)
     v = None if exp.voltage is None else jnp.log(jnp.asarray(exp.voltage.amplitudes))
-    return dd, (jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
+    x = (jnp.asarray(exp.reference.a), jnp.asarray(exp.reference.b), v)
+    F, _, _ = dd.check_steps(*x)          # at the integration steps the design's bound takes
+    return dd, x, F
 
 
 def fisher(p, opts: DesignOptions, exp) -> np.ndarray:
     """The whole experiment's Fisher matrix in the log groups at ``p``."""
-    dd, x = _whole(p, opts, exp)
-    return np.asarray(jax.jit(dd.fisher)(*x)[0])
+    return _whole(p, opts, exp)[2]
 
 
 def limits(p, opts: DesignOptions, exp, names, only=None) -> dict:
@@ -125,7 +127,7 @@ def limits(p, opts: DesignOptions, exp, names, only=None) -> dict:
     ``only``: these groups' rows, whatever their bound."""
     from identification.recording import OUTPUTS, U_COLS
 
-    dd, x = _whole(p, opts, exp)
+    dd, x, _ = _whole(p, opts, exp)
     B = np.asarray(jax.jit(dd.fisher_blocks)(*x))
     sig = np.asarray(dd.sigma)
     adc = opts.record.voltage_noise_std

@@ -86,7 +86,8 @@ def main(argv=None) -> int:
     p_first = load_params(tmp / "r1.json")
     d2 = design(p_first, dataclasses.replace(opts, target=a.target), progress=True)
     i = names.index(a.target)
-    res["second"] = {"design_wall_s": d2["wall_s"], "designed_bound_pct_at_estimate": float(100 * d2["after"][i])}
+    res["second"] = {"design_wall_s": d2["wall_s"], "designed_bound_pct_at_estimate": float(100 * d2["after"][i]),
+                     "design_integration": d2["integration"]}
     csv2 = E.record(p_true, d2["experiment"], opts, seed=400 + k, path=tmp / "rec2.csv")
     res["second"].update(identified(csv2, p_true, start, names, tmp / "r2.json"))
     s = res["second"]

@@ -106,6 +106,7 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
             "controller_period_s": o.controller_period, "periods": int(o.periods),
             "motor_counts_per_rev": int(o.record.motor_counts_per_rev),
             "highpass_hz": o.highpass_hz,
+            "integration": res.get("integration"),
             "reference": res["trajectory"].to_json(),
             "voltage": None if volt is None else volt.to_json(),
             "criterion": _criterion(o.target),

@@ -42,6 +42,13 @@ inverse finite in directions the starting excitation leaves unexcited). Its boun
 is the smallest the design finds for it within the rig's limits (a local optimum): what any
 experiment the design can find within those limits leaves of that group.
 
+The closed loop is integrated by RK4 with the steps its fastest mode at the workspace centre
+needs (:func:`identification.replay.substeps`) during the optimisation; the designed
+experiment's bound is computed with steps checked by doubling (:meth:`_Design.check_steps`):
+an experiment that drives the belts hard needs finer steps than its start, and steps too
+coarse damp the belts numerically, so that the bound says the damping groups are less
+determined than they are.
+
 The design is computed at ``p``, the best estimate so far, and the bound holds there: the
 belts' modes, and where the excitation must put its voltage, move with the arm's parameters.
 
@@ -87,6 +94,13 @@ from .synthesis import (WORKSPACE_CENTRE, FourierTrajectory, RecordOptions, _enc
                         fourier_series, saturated_fraction, synthesize)
 
 PENALTY = 1e4
+# The bound's integration check (_Design.check_steps): groups within this many times the target
+# (the ones an experiment's integration could move across it), a relative change below this
+# (a bound is a prediction of a scatter measured to a quarter by ten recordings: a few percent
+# of integration error are nothing against that), at most this many doublings.
+STEP_CHECK_REACH = 3.0
+STEP_CHECK_RTOL = 0.05
+STEP_CHECK_DOUBLINGS = 3
 
 
 @dataclass
@@ -169,6 +183,7 @@ class _Design:
         self.phases = jnp.asarray(Multisine.schroeder(np.asarray(self.freqs)))
         self.with_voltage = bool(opts.voltage and self.cycles)
         # the substeps depend on the closed loop at the start, the workspace centre at rest
+        # (checked on the designed experiment: check_steps)
         still = jnp.zeros((3, opts.n_harmonics))
         self.n_sub = substeps(self.model, p, self.setup(still, still))
 
@@ -200,9 +215,9 @@ class _Design:
         amp = 0.05 * self.umax / math.sqrt(F / 2.0)
         return jnp.log(jnp.broadcast_to(jnp.asarray(amp)[:, None], (3, F)))
 
-    def outputs(self, z, a, b, v=None, t=None, measured=None):
+    def outputs(self, z, a, b, v=None, t=None, measured=None, n_sub=None):
         y, _ = closed_loop_fixed(self.model, scale_groups(self.p, self.groups, z),
-                                 self.setup(a, b, v, t, measured), n_sub=self.n_sub)
+                                 self.setup(a, b, v, t, measured), n_sub=n_sub or self.n_sub)
         return y
 
     def sensitivities(self, a, b, v=None, t=None):
@@ -222,6 +237,36 @@ class _Design:
         if self.opts.highpass_hz:
             J = highpass(J, max(1, int(round(self.opts.sample_rate / self.opts.highpass_hz))))
         return J, y
+
+    def check_steps(self, a, b, v=None, t=None) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+        """The experiment's Fisher matrix with integration steps it does not depend on: ``n_sub``
+        doubled until doing so moves no group's Cramér–Rao bound within reach (below
+        :data:`STEP_CHECK_REACH` × the target) by more than :data:`STEP_CHECK_RTOL`; ``n_sub`` is
+        left at the steps accepted. Steps too coarse damp the belts numerically and hide how
+        much the belts' own damping shows in the outputs: the bound then says a damping group
+        is less determined than it is. Returns F and the simulated outputs at the accepted steps,
+        and the checks made (``[{"substeps", "max_bound_change"}]``)."""
+        def fisher(a, b, v):        # traced anew for every n_sub, which the trace reads
+            return jax.jit(lambda aa, bb, vv: self.fisher(aa, bb, vv, t))(a, b, v)
+
+        F, y = fisher(a, b, v)
+        checks = []
+        for _ in range(STEP_CHECK_DOUBLINGS):
+            n = self.n_sub
+            self.n_sub = 2 * n
+            F2, y2 = fisher(a, b, v)
+            b1, b2 = crb(np.asarray(F)), crb(np.asarray(F2))
+            near = np.isfinite(b2) & (b2 <= STEP_CHECK_REACH * TARGET_REL_STD)
+            change = float(np.max(np.abs(b1[near] / b2[near] - 1.0), initial=0.0))
+            checks.append({"substeps": n, "max_bound_change": change})
+            if change <= STEP_CHECK_RTOL:
+                self.n_sub = n
+                break
+            F, y = F2, y2
+        else:
+            log(f"design: the bound still moves by {100 * checks[-1]['max_bound_change']:.3g} % from "
+                f"{checks[-1]['substeps']} to {self.n_sub} RK4 steps per sample; it is given with {self.n_sub}")
+        return np.asarray(F), np.asarray(y), checks
 
     def fisher(self, a, b, v=None, t=None):
         """F = JᵀJ of the noise-scaled outputs over ``t``, and the simulated outputs."""
@@ -369,9 +414,12 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
     # the bound of the whole experiment, at the start and at the design
     n_all = int(round(opts.duration * opts.sample_rate)) + 1
     t_all = jnp.asarray(np.arange(n_all) / opts.sample_rate)
-    fisher_all = jax.jit(lambda aa, bb, vv: d.fisher(aa, bb, vv, t_all))
-    F0, _ = fisher_all(a0, b0, v0)
-    F1, y1 = fisher_all(a_opt, b_opt, v_opt)
+    F0, _ = jax.jit(lambda aa, bb, vv: d.fisher(aa, bb, vv, t_all))(a0, b0, v0)
+    n_opt = d.n_sub
+    F1, y1, checks = d.check_steps(a_opt, b_opt, v_opt, t_all)
+    if d.n_sub != n_opt:
+        log(f"design: optimised with {n_opt} RK4 steps per sample; its bound needs {d.n_sub} "
+            f"(doubling {n_opt} moved it by {100 * checks[0]['max_bound_change']:.3g} %)")
     _, _, (a_p, b_p, centre) = _fourier(a_opt, b_opt, d.period, d.centre, d.t)
     traj = FourierTrajectory(np.asarray(a_p), np.asarray(b_p), d.period, np.asarray(centre),
                              quantization_drift(p, opts))
@@ -394,7 +442,9 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
             "feasibility": d.feasibility(a_opt, b_opt, y1[:period_n]) | {
                 "saturated_fraction_all": saturated_fraction(np.asarray(y1)[:, 6:9], d.umax)},
             "outputs": np.asarray(y1), "t": np.asarray(t_all), "sigma": np.asarray(d.sigma),
-            "n_sub": d.n_sub, "wall_s": time.perf_counter() - t0, "options": opts}
+            "n_sub": d.n_sub, "integration": {"optimised_substeps_per_sample": n_opt,
+                                              "substeps_per_sample": d.n_sub, "step_doubling": checks},
+            "wall_s": time.perf_counter() - t0, "options": opts}
 
 
 __all__ = ["DesignOptions", "design", "information", "predicted_spread", "quantization_drift", "recording_options"]

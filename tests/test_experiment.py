@@ -399,3 +399,26 @@ def test_the_design_criterion_and_the_criterion_for_one_group():
     val, (info, _) = _Design.objective(stub, None, None)
     assert float(info) == pytest.approx(float(information(jnp.asarray(3 * F), t)), rel=1e-12)
     assert float(val) == pytest.approx(-float(info), rel=1e-12)
+
+
+def test_the_bound_is_computed_with_integration_steps_it_does_not_depend_on():
+    """Steps too coarse for an experiment change its bound (the belts damped numerically); the
+    design's check doubles them until the bound of every group within reach stays put."""
+    from identification.optimal_design import STEP_CHECK_REACH, STEP_CHECK_RTOL, DesignOptions, _Design
+    from robotau_jax.params import load_params
+
+    opts = DesignOptions(duration=1.0, periods=1, n_harmonics=3, repeats=0)
+    d = _Design(load_params(TRUTH), opts, np.arange(1001) / 1000.0)
+    a, b, _ = d._init_coeffs(np.random.default_rng(0))
+    v = d.init_voltage() + math.log(4.0)
+    d.n_sub = 1
+    F, y, checks = d.check_steps(a, b, v)
+    assert checks[0]["substeps"] == 1 and checks[0]["max_bound_change"] > STEP_CHECK_RTOL
+    assert d.n_sub > 1 and checks[-1]["max_bound_change"] <= STEP_CHECK_RTOL
+    assert y.shape == (1001, 9)
+    accepted = crb(F)
+    d.n_sub *= 4
+    finer = crb(np.asarray(jax.jit(d.fisher)(a, b, v)[0]))
+    near = finer <= STEP_CHECK_REACH * 0.02
+    assert near.sum() >= 10
+    np.testing.assert_allclose(accepted[near], finer[near], rtol=2 * STEP_CHECK_RTOL)
