@@ -215,9 +215,9 @@ class _Design:
         amp = 0.05 * self.umax / math.sqrt(F / 2.0)
         return jnp.log(jnp.broadcast_to(jnp.asarray(amp)[:, None], (3, F)))
 
-    def outputs(self, z, a, b, v=None, t=None, measured=None, n_sub=None):
+    def outputs(self, z, a, b, v=None, t=None, measured=None):
         y, _ = closed_loop_fixed(self.model, scale_groups(self.p, self.groups, z),
-                                 self.setup(a, b, v, t, measured), n_sub=n_sub or self.n_sub)
+                                 self.setup(a, b, v, t, measured), n_sub=self.n_sub)
         return y
 
     def sensitivities(self, a, b, v=None, t=None):
