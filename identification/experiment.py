@@ -204,7 +204,8 @@ def _check_agrees(path: Path, side: Path, exp: Experiment, meta: dict) -> None:
     fs, dur = float(meta["sample_rate_hz"]), float(meta["duration_s"])
     n = int(round(dur * fs)) + 1
     grid = np.arange(n) / fs
-    if t.size != n or np.max(np.abs(t - grid)) > 1e-6 / fs:
+    # the CSV's 10 digits round t by up to 5e-10·t (k/1024 s is not a short decimal)
+    if t.size != n or np.max(np.abs(t - grid)) > 1e-6 / fs + 1e-9 * dur:
         raise DataError(f"{path}: its time column is not the {dur:g} s at {fs:g} Hz ({n} samples from "
                         f"t = 0) that its sidecar {side.name} states ({t.size} samples, "
                         f"t = {t[0]:.6g} to {t[-1]:.6g} s)")

@@ -186,6 +186,7 @@ class _Design:
         # (checked on the designed experiment: check_steps)
         still = jnp.zeros((3, opts.n_harmonics))
         self.n_sub = substeps(self.model, p, self.setup(still, still))
+        self._fisher_at: dict = {}
 
     def _init_coeffs(self, rng):
         tr = FourierTrajectory.random(rng, self.period, self.opts.n_harmonics)
@@ -246,15 +247,12 @@ class _Design:
         much the belts' own damping shows in the outputs: the bound then says a damping group
         is less determined than it is. Returns F and the simulated outputs at the accepted steps,
         and the checks made (``[{"substeps", "max_bound_change"}]``)."""
-        def fisher(a, b, v):        # traced anew for every n_sub, which the trace reads
-            return jax.jit(lambda aa, bb, vv: self.fisher(aa, bb, vv, t))(a, b, v)
-
-        F, y = fisher(a, b, v)
+        F, y = self.whole_fisher(a, b, v, t)
         checks = []
         for _ in range(STEP_CHECK_DOUBLINGS):
             n = self.n_sub
             self.n_sub = 2 * n
-            F2, y2 = fisher(a, b, v)
+            F2, y2 = self.whole_fisher(a, b, v, t)
             b1, b2 = crb(np.asarray(F)), crb(np.asarray(F2))
             near = np.isfinite(b2) & (b2 <= STEP_CHECK_REACH * TARGET_REL_STD)
             change = float(np.max(np.abs(b1[near] / b2[near] - 1.0), initial=0.0))
@@ -267,6 +265,14 @@ class _Design:
             log(f"design: the bound still moves by {100 * checks[-1]['max_bound_change']:.3g} % from "
                 f"{checks[-1]['substeps']} to {self.n_sub} RK4 steps per sample; it is given with {self.n_sub}")
         return np.asarray(F), np.asarray(y), checks
+
+    def whole_fisher(self, a, b, v=None, t=None):
+        """:meth:`fisher`, compiled once for each number of steps (the trace reads ``n_sub``; a
+        function of its own for each, as jit keys its traces by the function, which would reuse
+        another count's)."""
+        if self.n_sub not in self._fisher_at:
+            self._fisher_at[self.n_sub] = jax.jit(lambda a, b, v, t: self.fisher(a, b, v, t))
+        return self._fisher_at[self.n_sub](a, b, v, t)
 
     def fisher(self, a, b, v=None, t=None):
         """F = JᵀJ of the noise-scaled outputs over ``t``, and the simulated outputs."""
@@ -414,7 +420,7 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
     # the bound of the whole experiment, at the start and at the design
     n_all = int(round(opts.duration * opts.sample_rate)) + 1
     t_all = jnp.asarray(np.arange(n_all) / opts.sample_rate)
-    F0, _ = jax.jit(lambda aa, bb, vv: d.fisher(aa, bb, vv, t_all))(a0, b0, v0)
+    F0, _ = d.whole_fisher(a0, b0, v0, t_all)
     n_opt = d.n_sub
     F1, y1, checks = d.check_steps(a_opt, b_opt, v_opt, t_all)
     if d.n_sub != n_opt:

@@ -268,6 +268,14 @@ def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
     rows = ["t,theta_ref,r_ref,z_ref"] + [f"{a:.10g},{b:.10g},{c:.10g},{e:.10g}" for a, (b, c, e) in zip(t, q)]
     bad.write_text("\n".join(rows) + "\n")
     assert load_experiment(bad)[0].reference.period == 1.0
+    # a rate whose time stamps are not short decimals (k/1024 s) loses digits in the CSV, not samples
+    slow = tmp_path / "slow.csv"
+    slow.with_suffix(".json").write_text(json.dumps(dict(meta, duration_s=30.0, sample_rate_hz=1024.0)))
+    t2 = np.arange(30 * 1024 + 1) / 1024.0
+    q2, _ = FourierTrajectory(np.array(series["a"]), np.array(series["b"]), 1.0, np.array(series["centre"]))(t2)
+    slow.write_text("t,theta_ref,r_ref,z_ref\n" + "\n".join(
+        f"{a:.10g},{b:.10g},{c:.10g},{e:.10g}" for a, (b, c, e) in zip(t2, q2)) + "\n")
+    assert load_experiment(slow)[0].reference.period == 1.0
     edited = rows.copy()
     edited[501] = f"{t[500]:.10g},{q[500, 0]:.10g},{q[500, 1] + 1e-3:.10g},{q[500, 2]:.10g}"
     bad.write_text("\n".join(edited) + "\n")
