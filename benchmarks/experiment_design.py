@@ -7,7 +7,7 @@ the spread of estimates over noise seeds.
 1. ``robotau design``'s computation (:func:`identification.experiment.design`) at the shipped
    truth (``data/robotau_synthetic_01_true_params.json``): the experiment, timed.
 2. For each of ``--truths`` new truths (all 33 unknowns of the shipped truth multiplied by
-   log-uniform factors in [0.5, 2], numpy seed 100 + k): a recording of that experiment with a
+   log-uniform factors in [0.5, 2], numpy seed 100 + k, k from ``--first-truth``): a recording of that experiment with a
    sampled-data PID at the sample rate on quantized encoders (``record --excitation``,
    ``--controller-period 1/rate``), identified by ``identify`` from a start whose 24 groups are
    off by log-uniform factors in [1/3, 3] (``--starts``, ``--spread``, ``--window``; timed).
@@ -86,6 +86,7 @@ def scored(out: dict, p_true, names) -> dict:
              and rows[n]["rel_std_pct"] <= 100 * TARGET_REL_STD]
     return {"iterations": out["iterations"], "converged": out["converged"], "sigma_hat": out["fit"]["sigma_hat"],
             "warnings": out["warnings"], "uncertainty": out["uncertainty"],
+            "drives": out["fit"].get("drives"),
             "window_redrawn": (out.get("window_start") or {}).get("redrawn"),
             "integration": out.get("integration"),
             "within_2pct": ident, "n_within_2pct": len(ident),
@@ -193,6 +194,8 @@ def truth_report(e: dict) -> str:
     u = e["uncertainty"]
     s = (f"- truth seed {e['truth_seed']}: {e['identify_wall_s']:.0f} s in all ({e['iterations']} iterations "
          f"on the whole recording after the window and the first seconds), σ̂ = {e['sigma_hat']:.3f}, "
+         + ("each drive's signals " + ", ".join(f"{d} {v['excess_sd']:+.1f}" for d, v in e["drives"].items())
+            + " standard deviations from their noise, " if e.get("drives") else "")
          + ("no warning" if not e["warnings"] else "warnings: " + "; ".join(e["warnings"])))
     if u.get("method") == "simulated repeats":
         s += (f"; σ from {u['repeats']} simulated repeats ({u['wall_s']:.0f} s; up to "
@@ -339,6 +342,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--periods", type=int, default=15)
     ap.add_argument("--iterations", type=int, default=120)
     ap.add_argument("--truths", type=int, default=2)
+    ap.add_argument("--first-truth", type=int, default=0, metavar="K",
+                    help="the first new truth is numpy seed 100 + K (noise seed 200 + K, start 300 + K)")
     ap.add_argument("--motor-counts", type=int, default=8192, help="motor encoder counts per revolution")
     ap.add_argument("--highpass", type=float, default=None, help="design for and identify with --highpass HZ")
     ap.add_argument("--seeds", type=int, default=10)
@@ -409,7 +414,7 @@ def main(argv=None) -> int:
     exc_csv, _ = save_experiment(tmp / "exc.csv", d)
     exp = d["experiment"]
     res["truths"] = []
-    for k in range(a.truths):
+    for k in range(a.first_truth, a.first_truth + a.truths):
         p_true = new_truth(shipped, 100 + k)
         csv = record(p_true, exp, opts, seed=200 + k, path=tmp / f"rec{k}.csv")
         t0 = time.perf_counter()

@@ -449,8 +449,7 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
         params[n] = {"value": v, "std": None, "initial": v, "fixed": True}
     done_at = run["done_at"]
     per_signal = np.sqrt(np.mean(np.asarray(r).reshape(-1, len(prob.signals)) ** 2, axis=0))
-    per_drive = {d: (math.sqrt(2 * c[0] / n), (c[0] - n / 2) / math.sqrt(n / 2)) for d, (c, n) in
-                 drive_costs(prob.groups, list(prob.signals), np.asarray(r).reshape(1, -1)).items()}
+    per_drive = drive_levels(prob.groups, list(prob.signals), np.asarray(r))
     warnings = fit_warnings(math.sqrt(st["sigma2"]), dict(zip(prob.signals, per_signal)), final, best,
                             per_drive)
     for w in warnings:
@@ -475,6 +474,7 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
         "fit": {"rel_err_pct": relative_errors(sim, prob.meas, prob.signals),
                 "cost": _f(0.5 * float(r @ r)), "sigma_hat": math.sqrt(st["sigma2"]),
                 "sigma_hat_per_signal": {c: _f(v) for c, v in zip(prob.signals, per_signal)},
+                "drives": {d: {"sigma_hat": _f(s), "excess_sd": _f(e)} for d, (s, e) in per_drive.items()},
                 "simulation_ok": bool(ok)},
         "warnings": warnings,
         "converged": bool(done_at[best] >= 0),
@@ -490,10 +490,22 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
 SIGMA_HAT_WARN = 1.5          # overall residual level, in units of the stated noise
 SIGMA_HAT_SIGNAL_WARN = 2.0   # one signal's
 WORSE_START = 2.0             # a start whose ½χ² ends this much above the best one's
-# One drive's ½χ² this many standard deviations √(n/2) above its n/2: on a recording of tens of
-# thousands of samples a σ̂ of 1.05 on one drive, far inside the levels above, is a wrong local
-# minimum of that drive's chain (at the true parameters the drives sit within a few)
-DRIVE_EXCESS_WARN = 10.0
+# One drive's ½χ² this many standard deviations √(n/2) above its n/2 (noise alone: above 4 once
+# in 30 000): on a recording of tens of thousands of samples a σ̂ of 1.01 on one drive, far inside
+# the levels above, is a wrong local minimum of that drive's chain. A mirror arrangement of a
+# chain (the intermediate shaft's inertia moved to the motor, the first belt softened) that fits
+# the window's half second as well as the right one ends a few standard deviations above the
+# noise on a 30 s recording, where the right minimum sits within ±2
+DRIVE_EXCESS_WARN = 4.0
+
+
+def drive_levels(groups, signals, r: np.ndarray) -> dict:
+    r"""Each drive's residual level, ``{drive: (σ̂, standard deviations above the noise)}``, from
+    the noise-scaled residuals ``r`` (n·S, signals in the order ``signals``): over its own
+    signals' n residuals, ``σ̂ = √(Σr²/n)`` and ``(½Σr² − n/2)/√(n/2)``, which noise alone
+    leaves within a few of zero (½Σr² of n unit normals has mean n/2 and variance n/2)."""
+    return {d: (math.sqrt(2 * c[0] / n), (c[0] - n / 2) / math.sqrt(n / 2))
+            for d, (c, n) in drive_costs(groups, signals, np.asarray(r).reshape(1, -1)).items()}
 
 
 def fit_warnings(sigma_hat: float, per_signal: dict, final_costs, best: int,
@@ -514,7 +526,7 @@ def fit_warnings(sigma_hat: float, per_signal: dict, final_costs, best: int,
     else:
         for d, (s, excess) in (per_drive or {}).items():
             if excess > DRIVE_EXCESS_WARN:
-                out.append(f"drive {d}: its signals' sigma_hat = {s:.4g} is {excess:.0f} standard "
+                out.append(f"drive {d}: its signals' sigma_hat = {s:.4g} is {excess:.1f} standard "
                            "deviations above the noise the sidecar states: the fit probably sits in "
                            "another local minimum of this drive's belts and inertias (try more "
                            "--starts), or the model misses something on this drive")
@@ -547,4 +559,4 @@ def validate(rec_path, params_path, *, preset_name: str = "thesis_tables", model
             "rel_err_pct": errs, "n_samples": rec.n}
 
 
-__all__ = ["Problem", "identify", "parse_estimate", "start_points", "validate"]
+__all__ = ["Problem", "drive_levels", "fit_warnings", "identify", "parse_estimate", "start_points", "validate"]

@@ -142,7 +142,8 @@ def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, opti
         return near
     best_now = np.min(np.asarray(hist_loss), axis=0)
     best_before = np.min(np.asarray(hist_loss[:-STALL_ITERS]), axis=0)
-    stalled = (best_before - best_now) <= ftol * 2.0 * best_now / m
+    with np.errstate(invalid="ignore"):        # a start whose every simulation failed: inf − inf
+        stalled = (best_before - best_now) <= ftol * 2.0 * best_now / m
     # On (nearly) noiseless data σ̂² itself shrinks every iteration, so also stop
     # once the log-parameters have stopped moving.
     recent = np.asarray(hist_z[-STALL_ITERS:])

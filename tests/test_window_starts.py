@@ -1,5 +1,6 @@
 """The window multi-start: per-drive combination of starts, the window itself, and its errors."""
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +83,33 @@ def test_a_drive_far_above_its_noise_is_warned_about():
     assert quiet == []
     w = fit_warnings(1.02, {"r": 1.05}, [10.0], 0, {"b": (1.0, 0.5), "h": (1.054, 2 * DRIVE_EXCESS_WARN)})
     assert len(w) == 1 and "drive h" in w[0] and "local minimum" in w[0]
+
+
+def test_a_drive_level_is_noise_alone_within_the_threshold_and_a_missed_oscillation_above_it():
+    """drive_levels on noise-scaled residuals of a 30 s recording at 1 kHz: pure noise stays below
+    the warning's threshold, in every one of 20 draws; a mirror arrangement of the z drive's
+    chain, which leaves a small oscillation it does not explain on that drive's signals (½Σr²
+    3 % above the noise's), is warned about, and only that drive."""
+    from identification.identify import DRIVE_EXCESS_WARN, drive_levels, fit_warnings
+
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
+    signals = list(OUTPUTS)
+    n = 30001
+    t = np.arange(n) / 1000.0
+    rng = np.random.default_rng(11)
+    worst = 0.0
+    for _ in range(20):
+        levels = drive_levels(groups, signals, rng.normal(size=(n, len(signals))))
+        assert set(levels) == {"b", "h", "v"}
+        worst = max(worst, max(abs(e) for _, e in levels.values()))
+    assert worst < DRIVE_EXCESS_WARN
+    r = rng.normal(size=(n, len(signals)))
+    # amplitude a on one of the drive's 3 signals adds n·a²/4 to its ½Σr² of 3n/2
+    r[:, OUTPUTS.index("theta_mv")] += math.sqrt(4 * 0.03 * 1.5) * np.sin(2 * np.pi * 177.0 * t)
+    levels = drive_levels(groups, signals, r)
+    assert levels["v"][1] > DRIVE_EXCESS_WARN > max(levels["b"][1], levels["h"][1])
+    w = fit_warnings(1.003, {c: 1.0 for c in signals}, [10.0], 0, levels)
+    assert len(w) == 1 and w[0].startswith("drive v")
 
 
 def test_head_keeps_the_first_seconds_and_a_consistent_sidecar():
