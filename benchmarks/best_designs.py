@@ -15,7 +15,13 @@ group against the designed experiment's there (read from
 voltages against their limits, and its bound with the duration ×4, encoders 4× finer, ADC noise ÷4 (as
 ``--limits`` reports them); with ``--faster F`` the same design again with every speed limit
 ×F. The defaults are the groups short of 2 % at the shipped truth, and the motors' viscous
-damping at the three new truths where the identification ends with 19 of 24.
+damping at the three new truths where the identification ends with 19 of 24. A case
+``TRUTH:all`` is the design over all 24 groups (``robotau design``'s default criterion) computed
+at that truth instead of the shipped one: how many groups the experiment ``design`` makes for
+that arm determines, were the arm known.
+
+    python benchmarks/best_designs.py --case 1:all --case 4:all --case 9:all \
+        --json-out benchmarks/designs_at_truth.json
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from identification.optimal_design import design  # noqa: E402
 
 DEFAULT_CASES = ("shipped:c2b", "shipped:c2h", "shipped:c2v",
                  "1:cmh+c1h", "1:cmv+c1v", "4:cmh+c1h", "4:cmv+c1v", "9:cmh+c1h", "9:cmv+c1v")
+ALL = "all"          # a case TRUTH:all is the D-design over all 24 groups at that truth
 TRUTHS_JSON = ROOT / "benchmarks" / "experiment_design_truths.json"
 
 
@@ -54,6 +61,14 @@ def designed_bound(truth: str, group: str) -> float | None:
         rows = next((t.get("limits") or {} for t in res["truths"] if t["truth_seed"] == 100 + int(truth)), {})
     row = rows.get(group)
     return None if row is None else row["as designed"]
+
+
+def all_groups(p, opts) -> dict:
+    """The regularised D-design (``robotau design``'s default) computed at ``p`` itself."""
+    d = design(p, opts, progress=False)
+    b = dict(zip(d["names"], (100 * d["after"]).tolist()))
+    return {"wall_s": d["wall_s"], "n_within_2pct": sum(v <= 100 * TARGET_REL_STD for v in b.values()),
+            "bound_pct_all": b, "integration": d["integration"]}
 
 
 def one(p, opts, group: str) -> dict:
@@ -78,6 +93,8 @@ def table(res: dict) -> str:
             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     fmt = (lambda x: "" if x is None else f"{x:.3g}")
     for c in res["cases"]:
+        if c["group"] == ALL:
+            continue
         b, j = c["best"], "bhv".index(c["group"][-1])
         lim = b["limits"]
         fast = c.get("faster")
@@ -87,7 +104,21 @@ def table(res: dict) -> str:
                     + f" | {fmt(lim['duration x4'])} | {fmt(lim['encoders /4'])} | {fmt(lim['voltage noise /4'])} | "
                     f"{fmt(lim['all three'])} | {b['max_speed'][j] / b['speed_limit'][j]:.0%} of its speed limit, "
                     f"{b['peak_voltage_fraction'][j]:.0%} of Umax |")
+    at_truth = [c for c in res["cases"] if c["group"] == ALL]
+    if len(at_truth) == len(res["cases"]):
+        rows = []
+    if at_truth:
+        rows += ([""] if rows else []) + ["| truth | D-design at that truth: groups within 2 % | short of 2 % [%] |", "|---|---:|---|"]
+        rows += [f"| {c['truth']} | {c['best']['n_within_2pct']} | "
+                 + ", ".join(f"{n} {fmt(v)}" for n, v in c["best"]["bound_pct_all"].items()
+                             if v > 100 * TARGET_REL_STD) + " |" for c in at_truth]
     return "\n".join(rows)
+
+
+def _write(res: dict, path: str) -> None:
+    tmp = Path(path).with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(res, indent=1, default=float) + "\n")
+    os.replace(tmp, path)
 
 
 def main(argv=None) -> int:
@@ -107,8 +138,15 @@ def main(argv=None) -> int:
         truth, group = c.split(":", 1)
         p = shipped if truth == "shipped" else E.new_truth(shipped, 100 + int(truth))
         t0 = time.perf_counter()
-        entry = {"truth": truth if truth == "shipped" else 100 + int(truth), "group": group,
-                 "designed_bound_pct": designed_bound(truth, group), "best": one(p, opts, group)}
+        entry = {"truth": truth if truth == "shipped" else 100 + int(truth), "group": group}
+        if group == ALL:
+            entry["best"] = all_groups(p, opts)
+            res["cases"].append(entry)
+            print(f"{c}: the D-design at that truth, {entry['best']['n_within_2pct']} groups within 2 %  "
+                  f"[{time.perf_counter() - t0:.0f} s]", flush=True)
+            _write(res, a.json_out)
+            continue
+        entry.update(designed_bound_pct=designed_bound(truth, group), best=one(p, opts, group))
         if a.faster:
             fast = dataclasses.replace(opts, max_speed=tuple(a.faster * v for v in opts.max_speed))
             entry["faster"] = {"factor": a.faster, **one(p, fast, group)}
@@ -118,9 +156,7 @@ def main(argv=None) -> int:
               f"(speeds {np.round(b['max_speed'], 3).tolist()}, voltage {np.round(b['peak_voltage_fraction'], 3).tolist()})"
               + (f", speed limits x{a.faster:g}: {entry['faster']['bound_pct']:.3g} %" if a.faster else "")
               + f"  [{time.perf_counter() - t0:.0f} s]", flush=True)
-        tmp = Path(a.json_out).with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(res, indent=1, default=float) + "\n")
-        os.replace(tmp, a.json_out)
+        _write(res, a.json_out)
     print(table(res))
     print(f"wrote {a.json_out}")
     return 0
