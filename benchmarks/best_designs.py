@@ -42,6 +42,7 @@ import experiment_design as E  # noqa: E402  (sets float64 and the import path)
 import numpy as np  # noqa: E402
 
 from identification.experiment import TARGET_REL_STD  # noqa: E402
+from identification.io import write_json  # noqa: E402
 from identification.optimal_design import design  # noqa: E402
 
 DEFAULT_CASES = ("shipped:c2b", "shipped:c2h", "shipped:c2v",
@@ -88,13 +89,12 @@ def table(res: dict) -> str:
     """The cases as a markdown table: the group's bound [%] in the designed experiment, in the best
     one for it, with the speed limits ×F, and the best one's with each resource changed; its own
     drive's peak reference speed and simulated voltage against their limits."""
-    rows = ["| truth | group | designed | best for it | groups within 2 % in it | speed limits ×F "
+    targeted = [c for c in res["cases"] if c["group"] != ALL]
+    rows = [] if not targeted else ["| truth | group | designed | best for it | groups within 2 % in it | speed limits ×F "
             "| duration ×4 | encoders 4× finer | ADC noise ÷4 | all three | its drive's peak reference speed, voltage |",
             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     fmt = (lambda x: "" if x is None else f"{x:.3g}")
-    for c in res["cases"]:
-        if c["group"] == ALL:
-            continue
+    for c in targeted:
         b, j = c["best"], "bhv".index(c["group"][-1])
         lim = b["limits"]
         fast = c.get("faster")
@@ -105,20 +105,12 @@ def table(res: dict) -> str:
                     f"{fmt(lim['all three'])} | {b['max_speed'][j] / b['speed_limit'][j]:.0%} of its speed limit, "
                     f"{b['peak_voltage_fraction'][j]:.0%} of Umax |")
     at_truth = [c for c in res["cases"] if c["group"] == ALL]
-    if len(at_truth) == len(res["cases"]):
-        rows = []
     if at_truth:
         rows += ([""] if rows else []) + ["| truth | D-design at that truth: groups within 2 % | short of 2 % [%] |", "|---|---:|---|"]
         rows += [f"| {c['truth']} | {c['best']['n_within_2pct']} | "
                  + ", ".join(f"{n} {fmt(v)}" for n, v in c["best"]["bound_pct_all"].items()
                              if v > 100 * TARGET_REL_STD) + " |" for c in at_truth]
     return "\n".join(rows)
-
-
-def _write(res: dict, path: str) -> None:
-    tmp = Path(path).with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(res, indent=1, default=float) + "\n")
-    os.replace(tmp, path)
 
 
 def main(argv=None) -> int:
@@ -144,7 +136,7 @@ def main(argv=None) -> int:
             res["cases"].append(entry)
             print(f"{c}: the D-design at that truth, {entry['best']['n_within_2pct']} groups within 2 %  "
                   f"[{time.perf_counter() - t0:.0f} s]", flush=True)
-            _write(res, a.json_out)
+            write_json(a.json_out, res)
             continue
         entry.update(designed_bound_pct=designed_bound(truth, group), best=one(p, opts, group))
         if a.faster:
@@ -156,7 +148,7 @@ def main(argv=None) -> int:
               f"(speeds {np.round(b['max_speed'], 3).tolist()}, voltage {np.round(b['peak_voltage_fraction'], 3).tolist()})"
               + (f", speed limits x{a.faster:g}: {entry['faster']['bound_pct']:.3g} %" if a.faster else "")
               + f"  [{time.perf_counter() - t0:.0f} s]", flush=True)
-        _write(res, a.json_out)
+        write_json(a.json_out, res)
     print(table(res))
     print(f"wrote {a.json_out}")
     return 0
