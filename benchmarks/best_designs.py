@@ -133,21 +133,19 @@ def main(argv=None) -> int:
         entry = {"truth": truth if truth == "shipped" else 100 + int(truth), "group": group}
         if group == ALL:
             entry["best"] = all_groups(p, opts)
-            res["cases"].append(entry)
-            print(f"{c}: the D-design at that truth, {entry['best']['n_within_2pct']} groups within 2 %  "
-                  f"[{time.perf_counter() - t0:.0f} s]", flush=True)
-            write_json(a.json_out, res)
-            continue
-        entry.update(designed_bound_pct=designed_bound(truth, group), best=one(p, opts, group))
-        if a.faster:
-            fast = dataclasses.replace(opts, max_speed=tuple(a.faster * v for v in opts.max_speed))
-            entry["faster"] = {"factor": a.faster, **one(p, fast, group)}
+            said = f"the D-design at that truth, {entry['best']['n_within_2pct']} groups within 2 %"
+        else:
+            entry.update(designed_bound_pct=designed_bound(truth, group), best=one(p, opts, group))
+            if a.faster:
+                fast = dataclasses.replace(opts, max_speed=tuple(a.faster * v for v in opts.max_speed))
+                entry["faster"] = {"factor": a.faster, **one(p, fast, group)}
+            b = entry["best"]
+            said = (f"designed {entry['designed_bound_pct']} %, best for it {b['bound_pct']:.3g} % "
+                    f"(speeds {np.round(b['max_speed'], 3).tolist()}, voltage "
+                    f"{np.round(b['peak_voltage_fraction'], 3).tolist()})"
+                    + (f", speed limits x{a.faster:g}: {entry['faster']['bound_pct']:.3g} %" if a.faster else ""))
         res["cases"].append(entry)
-        b = entry["best"]
-        print(f"{c}: designed {entry['designed_bound_pct']} %, best for it {b['bound_pct']:.3g} % "
-              f"(speeds {np.round(b['max_speed'], 3).tolist()}, voltage {np.round(b['peak_voltage_fraction'], 3).tolist()})"
-              + (f", speed limits x{a.faster:g}: {entry['faster']['bound_pct']:.3g} %" if a.faster else "")
-              + f"  [{time.perf_counter() - t0:.0f} s]", flush=True)
+        print(f"{c}: {said}  [{time.perf_counter() - t0:.0f} s]", flush=True)
         write_json(a.json_out, res)
     print(table(res))
     print(f"wrote {a.json_out}")
