@@ -31,7 +31,7 @@ samples (an MX graph of the SX virtual machine), the exact Jacobian by ``jacobia
 Levenberg–Marquardt loop in NumPy on CasADi's residual and Jacobian: the same iteration as
 :mod:`identification.lm` (Levenberg damping relative to max diag JᵀJ, Nielsen's update,
 geodesic acceleration from the velocity's trial, up to ``TRIES`` damped steps per
-Jacobian) and the same stop rule (:func:`identification.solve.converged`), so the two sides take
+Jacobian, the extension of a step the model underestimated) and the same stop rule (:func:`identification.solve.converged`), so the two sides take
 the same steps and only the residual/Jacobian machinery differs.
 
 Our side: ``identify(csv, estimate="unknown", init=<that start>, n_starts=1, max_iter=150)``,
@@ -73,7 +73,8 @@ except ImportError:                                   # pragma: no cover
 
 from benchmarks.numpy_model import numpy_params  # noqa: E402
 from identification import solve  # noqa: E402
-from identification.lm import ACCEL_MAX, LAMBDA0, LAMBDA_RANGE, RHO_GOOD, RHO_MIN, TRIES  # noqa: E402
+from identification.lm import (ACCEL_MAX, EXTEND_MAX, LAMBDA0, LAMBDA_RANGE, RHO_EXTEND, RHO_GOOD,  # noqa: E402
+                               RHO_MIN, TRIES)
 from identification.identify import Problem, identify  # noqa: E402
 from identification.parametrization import (BASE_GROUPS_UNKNOWN, group_initial_values,  # noqa: E402
                                             group_name)
@@ -307,7 +308,8 @@ class CasadiFit:
 def lm_numpy(fit: CasadiFit, z0: np.ndarray, max_iter: int, compiled: bool = False) -> dict:
     """identification.lm.step in NumPy (one start), stopped by identification.solve.converged:
     an iteration is one Jacobian and up to TRIES damped steps, each a trial of the velocity v
-    and, where the model did not hold well along it, of the accelerated step v + ½a."""
+    and, where the model did not hold well along it, of the accelerated step v + ½a; a taken
+    step with ρ ≥ RHO_EXTEND doubled while that lowers the cost."""
     m = fit.m
     z = np.asarray(z0, float).copy()
     lam, nu, rejections, step = LAMBDA0, 2.0, 0, math.inf
@@ -361,7 +363,17 @@ def lm_numpy(fit: CasadiFit, z0: np.ndarray, max_iter: int, compiled: bool = Fal
                 lam, nu = lam * nu, 2.0 * nu
             lam = min(max(lam, LAMBDA_RANGE[0]), LAMBDA_RANGE[1])
             if ok:
-                z, r = z + chosen[0], chosen[1]
+                delta, r = chosen[0], chosen[1]
+                if chosen[2] >= RHO_EXTEND:        # the extension: doubled while the cost falls
+                    c_best = 0.5 * r @ r
+                    for _ in range(EXTEND_MAX):
+                        r_x = fit.residual(z + 2.0 * delta, compiled)
+                        n_res += 1
+                        c_x = 0.5 * r_x @ r_x
+                        if not (np.isfinite(c_x) and c_x < c_best):
+                            break
+                        delta, r, c_best = 2.0 * delta, r_x, c_x
+                z = z + delta
                 break
         rejections = 0 if ok else rejections + 1
         it += 1

@@ -1,6 +1,7 @@
 """A batch of starts as one computation on one thread against split over every core
 (:mod:`identification.parallel`), on the shipped recording and on a 30 s, 1 kHz recording of a
-designed experiment with a sampled PID (its simulated repeats too).
+designed experiment with a sampled PID (its simulated repeats too, and one start on the whole
+recording, whose Jacobian's columns are split).
 
     python benchmarks/parallel_starts.py [--json-out benchmarks/parallel_starts.json]
 
@@ -137,6 +138,9 @@ def main(argv=None) -> int:
     rec = load_recording(tmp / "rec.csv")
     res["window_1khz"] = starts(Problem(head(rec, 0.5), truth, groups), 8, 10, cores)
     print("0.5 s window of the 1 kHz recording, 8 starts:", res["window_1khz"], flush=True)
+    # one start: its Jacobian's columns in parts, one per core, against in one computation
+    res["one_start_1khz"] = starts(Problem(rec, truth, groups), 1, 5, cores)
+    print("the whole 1 kHz recording, one start:", res["one_start_1khz"], flush=True)
     res["repeats_1khz"] = repeats(Problem(rec, truth, groups), 32, cores)
     print("simulated repeats of the 1 kHz recording:", res["repeats_1khz"], flush=True)
     res["eigh_on_two_threads"] = eigh_on_two_threads()

@@ -26,6 +26,13 @@ that need it. The accelerated step is tried when ``2‖a‖ ≤ 0.75·‖v‖`` 
 beside the step) and taken when it lowers the cost more than ``v``; a step is taken when
 ρ > 1e-4 and the new cost is finite.
 
+A taken step whose cost fell by more than the model predicts (ρ ≥ :data:`RHO_EXTEND`) met
+less curvature along it than JᵀJ says: the part of the Hessian JᵀJ leaves out, Σ rᵢ∇²rᵢ, is
+negative there, as along a weakly determined direction of a drive whose signals are not yet
+explained (a saddle's outflow is the extreme case). Each step then falls short of the minimum
+along its own line, and the fit creeps. Such a step is doubled, up to :data:`EXTEND_MAX`
+times, while each doubling lowers the cost further (one residual evaluation each).
+
 The damping is Levenberg's (a multiple of the identity, relative to H's largest diagonal
 entry) rather than Marquardt's diag(H): in log coordinates every parameter already has the
 same units, and diag(H) scaling lets the weakly determined groups take huge steps far from
@@ -53,6 +60,12 @@ LAMBDA_RANGE = (1e-15, 1e12)
 RHO_GOOD = 0.75        # a velocity step the Gauss–Newton model predicts this well is taken as it is
 ACCEL_MAX = 0.75       # largest 2‖a‖/‖v‖ of a step that is taken
 TRIES = 4              # damped steps tried per Jacobian before the iteration gives up
+# A taken step with ρ at least this is doubled while that lowers the cost, at most EXTEND_MAX
+# times: ρ scatters about 1 where the model holds; a whole 30 s recording fitted from the
+# minimum of its first 3.9 s crept along a weakly determined damping at ρ ≈ 1.2–1.9 for 80
+# iterations, where a doubled step gained once or twice more before it overshot
+RHO_EXTEND = 1.25
+EXTEND_MAX = 5
 # curvature, relative to the largest, below which a direction does not count in the decrement:
 # the weakest directions that matter are 1e-10 of the largest (groups' σ five decades apart)
 DECREMENT_FLOOR = 1e-13
@@ -95,9 +108,11 @@ def decrement(g, H):
     return jnp.where(jnp.isfinite(d), d, jnp.inf)
 
 
-def residual_and_jacobian(fn, z, args):
-    """``fn(z, args)`` and its Jacobian by forward mode, the primal computed once."""
-    basis = jnp.eye(z.shape[0], dtype=z.dtype)
+def residual_and_jacobian(fn, z, args, basis=None):
+    """``fn(z, args)`` and its Jacobian by forward mode, the primal computed once; with
+    ``basis`` (k, P), only the directional derivatives along its rows (the Jacobian's columns
+    of a part of the parameters, for a Jacobian computed in parts side by side)."""
+    basis = jnp.eye(z.shape[0], dtype=z.dtype) if basis is None else basis
     r, cols = jax.vmap(lambda v: jax.jvp(lambda zz: fn(zz, args), (z,), (v,)),
                        out_axes=(None, 1))(basis)
     return r, cols
@@ -108,7 +123,11 @@ def step(fn, z, state: LMState, args, tries=TRIES):
     at ``z_next``, and the residuals and Jacobian at ``z`` (what the statistics of a fit need at
     its optimum, from the same compiled function: with ``tries = 0`` (a traced integer, so the
     function is the same) no step is tried and only ``r`` and ``J`` are computed)."""
-    r, J = residual_and_jacobian(fn, z, args)
+    return step_from(fn, z, state, args, *residual_and_jacobian(fn, z, args), tries)
+
+
+def step_from(fn, z, state: LMState, args, r, J, tries=TRIES):
+    """:func:`step` given the residuals ``r`` and Jacobian ``J`` at ``z``."""
     g = J.T @ r
     H = J.T @ J
     cost = 0.5 * r @ r
@@ -117,13 +136,14 @@ def step(fn, z, state: LMState, args, tries=TRIES):
 
     # One residual evaluation per pass, so that the simulation is traced (and compiled) once:
     # the first pass of a try evaluates z + v, the second (only when the Gauss–Newton model
-    # did not hold well enough, ρ_v < RHO_GOOD) z + δ with the acceleration.
+    # did not hold well enough, ρ_v < RHO_GOOD) z + δ with the acceleration; after a step is
+    # taken with ρ ≥ RHO_EXTEND, each further pass z + 2δ (the extension).
     def attempt(c):
-        lam, nu, tries, passes, second, delta, r_v, rho_v, r_next, taken = c
+        lam, nu, tries, passes, second, delta, r_v, rho_v, r_next, taken, ext, n_ext, c_best = c
         cho = jax.scipy.linalg.cho_factor(H + lam * scale * eye)
         v = jax.scipy.linalg.cho_solve(cho, -g)
         predicted = -(g @ v + 0.5 * v @ H @ v)
-        r_x = fn(z + jnp.where(second, delta, v), args)
+        r_x = fn(z + jnp.where(ext, 2.0 * delta, jnp.where(second, delta, v)), args)
         c_x = 0.5 * r_x @ r_x
         rho_x = (cost - c_x) / jnp.where(predicted > 0, predicted, jnp.inf)
         ok_x = jnp.isfinite(c_x) & (rho_x > RHO_MIN)
@@ -148,17 +168,28 @@ def step(fn, z, state: LMState, args, tries=TRIES):
         nu_next = jnp.where(taken, 2.0, jnp.where(rejected, 2.0 * nu, nu))
         delta_next = jnp.where(use_acc, delta, jnp.where(go_on, d_acc, v))
         r_taken = jnp.where(use_acc | ~second, r_x, r_v)
-        return (jnp.clip(lam_next, *LAMBDA_RANGE), nu_next,
-                tries + (~go_on).astype(tries.dtype), passes + 1, go_on,
-                delta_next, jnp.where(second, r_v, r_x), jnp.where(second, rho_v, rho_x),
-                jnp.where(taken, r_taken, r_next), taken)
+        c_taken = jnp.where(use_acc | ~second, c_x, c_v)
+        # the extension's pass: the doubled step kept while it lowers the cost
+        longer = jnp.isfinite(c_x) & (c_x < c_best)
+        ext_next = jnp.where(ext, longer & (n_ext + 1 < EXTEND_MAX), taken & (rho >= RHO_EXTEND) & (EXTEND_MAX > 0))
+
+        def pick(e, n):
+            return jnp.where(ext, e, n)
+        return (pick(lam, jnp.clip(lam_next, *LAMBDA_RANGE)), pick(nu, nu_next),
+                pick(tries, tries + (~go_on).astype(tries.dtype)), passes + 1, pick(second, go_on),
+                pick(jnp.where(longer, 2.0 * delta, delta), delta_next),
+                pick(r_v, jnp.where(second, r_v, r_x)), pick(rho_v, jnp.where(second, rho_v, rho_x)),
+                pick(jnp.where(longer, r_x, r_next), jnp.where(taken, r_taken, r_next)),
+                ext | taken, ext_next, pick(n_ext + 1, jnp.array(0, jnp.int32)),
+                pick(jnp.where(longer, c_x, c_best), c_taken))
 
     f = z.dtype
     carry = (state.lam, state.nu, jnp.array(0, jnp.int32), jnp.array(0, jnp.int32),
              jnp.array(False), jnp.zeros_like(z),
-             r, jnp.array(0.0, f), r, jnp.array(False))
-    lam, nu, _, passes, _, delta, _, _, r_next, ok = jax.lax.while_loop(
-        lambda c: (~c[-1]) & (c[2] < tries), attempt, carry)
+             r, jnp.array(0.0, f), r, jnp.array(False), jnp.array(False), jnp.array(0, jnp.int32),
+             jnp.array(jnp.inf, f))
+    lam, nu, _, passes, _, delta, _, _, r_next, ok, _, _, _ = jax.lax.while_loop(
+        lambda c: ((~c[9]) & (c[2] < tries)) | c[10], attempt, carry)
     new = LMState(lam=lam, nu=nu,
                   rejections=jnp.where(ok, 0, state.rejections + 1).astype(jnp.int32),
                   step=jnp.max(jnp.abs(jnp.where(jnp.isfinite(delta), delta, jnp.inf))),
@@ -166,4 +197,4 @@ def step(fn, z, state: LMState, args, tries=TRIES):
     return jnp.where(ok, z + delta, z), new, ok, r_next, r, J
 
 
-__all__ = ["DECREMENT_FLOOR", "LMState", "decrement", "init", "residual_and_jacobian", "step"]
+__all__ = ["DECREMENT_FLOOR", "EXTEND_MAX", "LMState", "RHO_EXTEND", "decrement", "init", "residual_and_jacobian", "step", "step_from"]

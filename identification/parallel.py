@@ -4,12 +4,15 @@ XLA on a CPU runs one computation on one core: the simulations of a batch of sta
 into one computation, run one after the other on that core, however many the machine has.
 JAX releases the interpreter lock while a computation runs, so the parts of a batch
 dispatched from as many threads run side by side. On an accelerator a vmapped batch is
-already parallel, and there the batch is computed as one.
+already parallel, and there the batch is computed as one. A single start's forward-mode
+Jacobian is split the same way, by its columns (:func:`column_bases`): each part one
+computation with its share of the tangents.
 """
 
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
@@ -17,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}     # by their number of threads
+_PREFIX = "robotau"
 
 
 def workers() -> int:
@@ -34,10 +38,12 @@ def run_all(fn: Callable, items: Sequence) -> list:
     """``[fn(x) for x in items]``, each on its own thread (at most :func:`workers` at a time),
     every result computed (``block_until_ready``) before it is returned."""
     k = min(workers(), len(items))
-    if k <= 1:
+    # from a part already running on a pool thread: its own pool's threads may all be busy
+    # waiting on such parts, so these items run here, one after the other
+    if k <= 1 or threading.current_thread().name.startswith(_PREFIX):
         return [jax.block_until_ready(fn(x)) for x in items]
     if k not in _POOLS:
-        _POOLS[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="robotau")
+        _POOLS[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix=_PREFIX)
     futures = [_POOLS[k].submit(lambda x=x: jax.block_until_ready(fn(x))) for x in items]
     return [f.result() for f in futures]
 
@@ -50,6 +56,15 @@ def parts(n: int, size: int | None = None) -> tuple[int, int]:
         return -(-n // size), size
     k = max(1, min(workers(), n))
     return k, -(-n // k)
+
+
+def column_bases(P: int) -> list:
+    """The tangents of a P-column forward-mode Jacobian in one part per core: ``k`` arrays of
+    ``b`` rows of the identity (``k·b ≥ P``, the last part padded with zero rows, so that every
+    part has one shape and one compiled function serves them all)."""
+    k, b = parts(P)
+    eye = jnp.eye(k * b, P)
+    return [eye[i * b:(i + 1) * b] for i in range(k)]
 
 
 def split(tree, k: int, b: int) -> list:
@@ -80,4 +95,4 @@ def batched(fn: Callable, batch, shared: tuple, n: int, size: int | None = None)
     return join(run_all(lambda part: fn(*part, *shared), split(batch, k, b)), n)
 
 
-__all__ = ["batched", "join", "parts", "run_all", "split", "workers"]
+__all__ = ["batched", "column_bases", "join", "parts", "run_all", "split", "workers"]

@@ -61,7 +61,10 @@ def compiled_solver(problem, optimizer: str, lr: float,
     ``residual_args``). ``starts=1``: the same functions on one start, compiled without the
     batch dimension (a vmapped simulation takes longer to compile)."""
     single = starts == 1
-    key = (optimizer, lr, w_prior) + (("args",) if with_args else ()) + (("single",) if single else ())
+    # one start's Jacobian in as many parts as the cores (_columns_in_parts), or in one
+    columns = len(parallel.column_bases(problem.P)) if single and optimizer == "lm" else 1
+    key = ((optimizer, lr, w_prior) + (("args",) if with_args else ()) + (("single",) if single else ())
+           + (("columns", columns),))
     if key in problem._compiled:
         return problem._compiled[key]
 
@@ -114,8 +117,32 @@ def compiled_solver(problem, optimizer: str, lr: float,
         def batched(f, in_axes):
             return eqx.filter_jit(eqx.filter_vmap(f, in_axes=in_axes))
     out = (batched(init1, (0, 0)), batched(step1, (0, 0, 0, None)))
+    if columns > 1:
+        out = (out[0], _columns_in_parts(fn, problem.m))
     problem._compiled[key] = out
     return out
+
+
+def _columns_in_parts(fn, m: int):
+    """One start's LM iteration (``step1``'s arguments and results, with the batch axis of
+    one) with the Jacobian's columns computed in parts side by side, one per core: a single
+    start is one computation, which XLA runs on one core of a CPU, and the Jacobian is most of
+    an iteration's work (:mod:`identification.parallel`)."""
+    jac = eqx.filter_jit(lambda z, args, basis: lm.residual_and_jacobian(fn, z, args, basis))
+
+    @eqx.filter_jit
+    def rest(z, s, args, tries, r, J):
+        z2, s2, accepted, r2, r, J = lm.step_from(fn, z, s, args, r, J, tries)
+        return (z2, s2, accepted, 0.5 * jnp.sum(r2[:m] ** 2), s2.step, s2.rejections,
+                s2.decrement, (r[:m], J[:m]))
+
+    def step(Z, S, args, tries):
+        z, s, a = (jax.tree_util.tree_map(lambda y: y[0], x) for x in (Z, S, args))
+        bases = parallel.column_bases(z.shape[0])
+        cols = parallel.run_all(lambda B: jac(z, a, B.astype(z.dtype)), bases)
+        J = jnp.concatenate([c[1] for c in cols], axis=1)[:, :z.shape[0]]
+        return jax.tree_util.tree_map(lambda y: y[None], rest(z, s, a, tries, cols[0][0], J))
+    return step
 
 
 def converged(hist_loss, hist_z, Z, accepted, proposal, rejections, m: int, optimizer: str,
