@@ -82,9 +82,7 @@ def compiled_solver(problem, optimizer: str, lr: float,
             return lm.init(z)
 
         def step1(z, s, args, tries):
-            z2, s2, accepted, r2, r, J = lm.step(fn, z, s, args, tries)
-            return (z2, s2, accepted, 0.5 * jnp.sum(r2[:problem.m] ** 2), s2.step, s2.rejections,
-                    s2.decrement, (r[:problem.m], J[:problem.m]))
+            return _lm_outputs(lm.step(fn, z, s, args, tries), problem.m)
     elif optimizer == "optax":
         import optax
 
@@ -123,23 +121,34 @@ def compiled_solver(problem, optimizer: str, lr: float,
     return out
 
 
+def _lm_outputs(out, m: int):
+    """What the solver loop takes from :func:`identification.lm.step`'s results, the data
+    residuals (the first ``m``) apart from the prior's."""
+    z2, s2, accepted, r2, r, J = out
+    return (z2, s2, accepted, 0.5 * jnp.sum(r2[:m] ** 2), s2.step, s2.rejections,
+            s2.decrement, (r[:m], J[:m]))
+
+
 def _columns_in_parts(fn, m: int):
     """One start's LM iteration (``step1``'s arguments and results, with the batch axis of
     one) with the Jacobian's columns computed in parts side by side, one per core: a single
     start is one computation, which XLA runs on one core of a CPU, and the Jacobian is most of
     an iteration's work (:mod:`identification.parallel`)."""
     jac = eqx.filter_jit(lambda z, args, basis: lm.residual_and_jacobian(fn, z, args, basis))
-
-    @eqx.filter_jit
-    def rest(z, s, args, tries, r, J):
-        z2, s2, accepted, r2, r, J = lm.step_from(fn, z, s, args, r, J, tries)
-        return (z2, s2, accepted, 0.5 * jnp.sum(r2[:m] ** 2), s2.step, s2.rejections,
-                s2.decrement, (r[:m], J[:m]))
+    rest = eqx.filter_jit(lambda z, s, args, tries, r, J: _lm_outputs(lm.step_from(fn, z, s, args, r, J, tries), m))
+    compiled = []
 
     def step(Z, S, args, tries):
         z, s, a = (jax.tree_util.tree_map(lambda y: y[0], x) for x in (Z, S, args))
-        bases = parallel.column_bases(z.shape[0])
-        cols = parallel.run_all(lambda B: jac(z, a, B.astype(z.dtype)), bases)
+        bases = [B.astype(z.dtype) for B in parallel.column_bases(z.shape[0])]
+        if not compiled:
+            # the first part alone first: its compilation serves every part, where parts
+            # started together could each compile it
+            first = jax.block_until_ready(jac(z, a, bases[0]))
+            compiled.append(True)
+            cols = [first] + parallel.run_all(lambda B: jac(z, a, B), bases[1:])
+        else:
+            cols = parallel.run_all(lambda B: jac(z, a, B), bases)
         J = jnp.concatenate([c[1] for c in cols], axis=1)[:, :z.shape[0]]
         return jax.tree_util.tree_map(lambda y: y[None], rest(z, s, a, tries, cols[0][0], J))
     return step
