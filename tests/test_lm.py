@@ -24,8 +24,8 @@ def _iterations_to(fn, z0, z_min, tol=1e-8, max_iter=300):
     return None
 
 
-def test_a_step_out_of_a_saddle_is_extended_while_the_cost_falls():
-    # ½(1 − z²)² + ½ε²z² with ε² = 1.9: z = 0 is a saddle (curvature ε² − 2 = −0.1) that
+def test_a_step_along_negative_curvature_is_extended_while_the_cost_falls():
+    # ½(1 − z²)² + ½ε²z² with ε² = 1.9: z = 0 is a maximum (curvature ε² − 2 = −0.1) that
     # Gauss–Newton sees as a minimum (curvature ε²), so every step leaves it by 5 % of z; the
     # minimum is at z² = 1 − ε²/2 = 0.05. From z = 1e-3 undoubled steps take 176 iterations
     # to come within 1e-4 of it, the doubled ones 11.
