@@ -59,7 +59,8 @@ def compiled_solver(problem, optimizer: str, lr: float,
     timed run to leave compilation out). ``with_args``: the functions take ``(C, scale, A)``
     and pass ``args=A`` (per start) to ``problem.residual`` (see :func:`run`'s
     ``residual_args``). ``starts=1``: the same functions on one start, compiled without the
-    batch dimension (a vmapped simulation takes longer to compile)."""
+    batch dimension (a vmapped simulation takes longer to compile); with LM on a CPU with
+    several cores its Jacobian then in parts side by side (:func:`_columns_in_parts`)."""
     single = starts == 1
     # one start's Jacobian in as many parts as the cores (_columns_in_parts), or in one
     columns = len(parallel.column_bases(problem.P)) if single and optimizer == "lm" else 1
@@ -136,17 +137,16 @@ def _columns_in_parts(fn, m: int):
     an iteration's work (:mod:`identification.parallel`)."""
     jac = eqx.filter_jit(lambda z, args, basis: lm.residual_and_jacobian(fn, z, args, basis))
     rest = eqx.filter_jit(lambda z, s, args, tries, r, J: _lm_outputs(lm.step_from(fn, z, s, args, r, J, tries), m))
-    compiled = []
+    bases: list = []                     # the parts' tangents, made at the first call
 
     def step(Z, S, args, tries):
         z, s, a = (jax.tree_util.tree_map(lambda y: y[0], x) for x in (Z, S, args))
-        bases = [B.astype(z.dtype) for B in parallel.column_bases(z.shape[0])]
-        if not compiled:
+        if not bases:
+            bases.extend(B.astype(z.dtype) for B in parallel.column_bases(z.shape[0]))
             # the first part alone first: its compilation serves every part, where parts
             # started together could each compile it
-            first = jax.block_until_ready(jac(z, a, bases[0]))
-            compiled.append(True)
-            cols = [first] + parallel.run_all(lambda B: jac(z, a, B), bases[1:])
+            cols = [jax.block_until_ready(jac(z, a, bases[0]))] + parallel.run_all(
+                lambda B: jac(z, a, B), bases[1:])
         else:
             cols = parallel.run_all(lambda B: jac(z, a, B), bases)
         J = jnp.concatenate([c[1] for c in cols], axis=1)[:, :z.shape[0]]
