@@ -147,6 +147,22 @@ class Problem:
         return h.hexdigest()[:16]
 
 
+def _window_summary(window: dict) -> str:
+    """One line on what the window start did (:func:`~identification.window_starts.window_start`'s report)."""
+    out = f"window start: {window['samples']} samples; per drive from starts {window['chosen']}"
+    for x in window["redrawn"]:
+        why = ([f"drives {', '.join(x['drives'])} above their noise"] if x["drives"] else []) + (
+            [f"drives {', '.join(x['unsettled'])} with two arrangements as good"] if x.get("unsettled") else [])
+        out += f"; {' and '.join(why)}: {x['starts']} more starts"
+        out += "".join(f", drive {d}'s mode moved to its residuals' {f:.1f} Hz in {x['placed']} of them"
+                       for d, f in x["residual_peak_hz"].items() if x["placed"])
+    for d, a in (window.get("alternatives") or {}).items():
+        out += f"; drive {d}: two arrangements carried to the first seconds' fit, the {a['chosen']} kept"
+    if window["refined_s"]:
+        out += f"; then the first {window['refined_s']:.3g} s"
+    return out
+
+
 def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathLike | Params | None = None,
              preset_name: str = "thesis_tables", model: str = "lagrange", out: str | os.PathLike | None = None,
              plot: str | os.PathLike | None = None, resume: bool = False, n_starts: int | None = None,
@@ -249,12 +265,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
                               highpass_hz=highpass_hz, n_sub=coarse),
             rec, Z0, window_s, max_iter=max_iter, progress=progress, spread=spread, seed=seed,
             refine_at=refine_at if stepped else None)
-        log(f"window start: {window['samples']} samples; per drive from starts {window['chosen']}"
-            + "".join(f"; drives {', '.join(x['drives'])} above their noise: {x['starts']} more starts"
-                      + "".join(f", drive {d}'s mode moved to its residuals' {f:.1f} Hz in {x['placed']} of them"
-                                for d, f in x["residual_peak_hz"].items() if x["placed"])
-                      for x in window["redrawn"])
-            + (f"; then the first {window['refined_s']:.3g} s" if window["refined_s"] else ""))
+        log(_window_summary(window))
         if window["above_noise"]:
             # said now: the whole recording's fit from here can take many slow iterations
             early.append("window start: " + ", ".join(f"drive {d}'s signals {x:.0f}" for d, x in window["above_noise"].items())

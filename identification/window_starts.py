@@ -27,11 +27,15 @@ starts that go wrong on different drives can be combined:
    or by the split of its inertia (:mod:`identification.mode_placement`, up to
    :data:`PLACED_STARTS`) and with the drive's
    groups drawn within the spread around its current values (the rest), and each drive
-   chosen again (the choice only improves);
+   chosen again (the choice only improves); so is a drive whose window fits hold another
+   arrangement of its chain nearly as good as its best (:func:`alternatives`), with drawn
+   starts only: half a second can leave the right arrangement and a wrong one within a few
+   tenths of each other, both near the noise, while the right basin, reached, is tens lower;
 6. on a recording much longer than the window that combination is fitted to its first
    √(window·duration) seconds (a few seconds, at a fraction of the whole recording's cost per
-   iteration, where the window left each drive's groups tens of their final σ away), and the
-   whole recording is then fitted from there, as one start.
+   iteration, where the window left each drive's groups tens of their final σ away), beside
+   the combination with each such drive's other arrangement if one is still left, each drive
+   chosen again from those fits; the whole recording is then fitted from there, as one start.
 """
 
 from __future__ import annotations
@@ -76,6 +80,13 @@ SPLIT_TARGETS = (-0.25, -0.2, -0.15, -0.1, -0.05, 0.0, 0.05)
 # √(n/2) of n/2 (the coarse integration adds to them); a mirror minimum sits further above
 # (`redrawn` in the result says by how much)
 NOISE_SD_LIMIT = 4.0
+# Half a second of a recording can leave two arrangements of a chain (the shaft's inertia moved
+# to the motor and the first belt softened, and the right one) with costs within a few tenths of
+# each other, where thirty seconds tell them apart by tens of standard deviations: a drive's
+# best distinct window fit (its chain groups this far apart in log) within this much of its best
+# ½Σr² is carried to the first seconds' fit beside it, and the drive chosen there
+ALT_COST = 5.0
+ALT_LOG = 0.25
 DRIVE_SIGNALS = {"b": ("theta_mb", "theta", "u_b"),
                  "h": ("theta_mh", "r", "u_h"),
                  "v": ("theta_mv", "z", "u_v")}
@@ -228,6 +239,27 @@ def redistributions(names, g0: np.ndarray, z: np.ndarray) -> np.ndarray:
     return np.array(out).reshape(-1, len(z))
 
 
+def alternatives(names, names_groups, signals, Z: np.ndarray, r: np.ndarray, chosen: dict) -> dict:
+    """For each drive, the window fit of another arrangement of its chain as good as its chosen
+    one: ``{drive: (start, ½Σr² above the chosen fit's)}`` for the lowest-cost fit whose chain
+    groups (:func:`chain_groups`) differ from the chosen fit's by more than :data:`ALT_LOG` in
+    log and whose drive cost is within :data:`ALT_COST` of it (window fits ``Z`` (K, P),
+    noise-scaled residuals ``r``, ``chosen`` as :func:`combine` returns it; ``names`` the
+    groups' names)."""
+    out = {}
+    for d, (cost_d, _) in drive_costs(names_groups, signals, r).items():
+        ch = [names.index(k) for k in chain_groups(d) if k in names]
+        if not ch:
+            continue
+        best = chosen[d]
+        far = np.max(np.abs(Z[:, ch] - Z[best, ch]), axis=1) > ALT_LOG
+        gap = np.where(far & np.isfinite(cost_d), cost_d - cost_d[best], np.inf)
+        k = int(np.argmin(gap))
+        if gap[k] <= ALT_COST:
+            out[d] = (k, float(gap[k]))
+    return out
+
+
 def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: int,
                  progress: bool, spread: float = WINDOW_SPREAD, seed: int = 0,
                  refine_at=None) -> tuple[np.ndarray, dict]:
@@ -259,34 +291,49 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
     placer = None
     for _ in range(EXTRA_ROUNDS):
         loud = above_noise(win.groups, list(win.signals), r, chosen)
-        if not loud:
+        unsure = {d: gap for d, (_, gap) in alternatives(win.names, win.groups, list(win.signals), Z, r,
+                                                        chosen).items() if d not in loud}
+        if not loud and not unsure:
             break
-        placer = placer or ModePlacer(win)
-        P, peaks = placed_starts(placer, win, Z, r, z, chosen, loud, PLACED_STARTS)
-        X = np.concatenate([P, drive_starts(win.groups, z, set(loud), spread, EXTRA_STARTS - len(P), rng)])
+        P, peaks = np.zeros((0, Z.shape[1])), {}
+        if loud:
+            placer = placer or ModePlacer(win)
+            P, peaks = placed_starts(placer, win, Z, r, z, chosen, loud, PLACED_STARTS)
+        X = np.concatenate([P, drive_starts(win.groups, z, set(loud) | set(unsure), spread,
+                                            EXTRA_STARTS - len(P), rng)])
         Zx, rx, cx = fit(X)
         Z, r, costs = np.concatenate([Z, Zx]), np.concatenate([r, rx]), np.concatenate([costs, cx])
         z, chosen = combine(win.groups, list(win.signals), Z, r, costs)
-        rounds.append({"drives": loud, "starts": EXTRA_STARTS, "placed": int(len(P)),
+        rounds.append({"drives": loud, "unsettled": unsure, "starts": EXTRA_STARTS, "placed": int(len(P)),
                        "residual_peak_hz": peaks})
     loud = above_noise(win.groups, list(win.signals), r, chosen)
-    refined, its, damping = None, 0, None
+    refined, its, damping, alt, kept = None, 0, None, {}, {}
     mid_s = math.sqrt(window_s * rec.duration)
     if mid_s <= rec.duration / 2:
         mid = (problem_at(head(rec, mid_s)) if refine_at is None
                else refine_at(head(rec, mid_s), z))
-        run = solve.run(mid, z[None], optimizer="lm", max_iter=max_iter, lr=0.0, checkpoint=None,
+        alt = alternatives(win.names, win.groups, list(win.signals), Z, r, chosen)
+        Zm = np.array([z] * (2 if alt else 1))
+        for d, (k, _) in alt.items():
+            idx = [i for i, g in enumerate(win.groups) if drive_of(g) == d]
+            Zm[1, idx] = Z[k][idx]
+        run = solve.run(mid, Zm, optimizer="lm", max_iter=max_iter, lr=0.0, checkpoint=None,
                         resume=False, progress=progress, callback=None, fingerprint="")
-        z, refined, its = np.asarray(run["Z"][0]), float(mid.rec.duration), int(run["iterations"])
-        damping = float(np.asarray(run["damping"]).reshape(-1)[0])
+        refined, its = float(mid.rec.duration), int(run["iterations"])
+        rm = run["final"]["r"][:, :mid.m] / run["scale"][:, None]
+        z, kept = combine(mid.groups, list(mid.signals), np.asarray(run["Z"]), rm, 0.5 * np.sum(rm ** 2, axis=1))
+        damping = float(np.min(np.asarray(run["damping"]).reshape(-1)))
     return z, {"seconds": float(win.rec.duration), "samples": int(win.rec.n),
                "starts": int(Z0.shape[0]), "redistributed": int(len(C)),
                "costs": [float(c) for c in costs], "chosen": chosen,
                "redrawn": rounds, "above_noise": loud,
-               "refined_s": refined, "refine_iterations": its, "damping": damping}
+               "refined_s": refined, "refine_iterations": its, "damping": damping,
+               "alternatives": {d: {"start": k, "window_cost_above": gap,
+                                    "chosen": "alternative" if kept.get(d) == 1 else "window's best"}
+                                for d, (k, gap) in alt.items()}}
 
 
-__all__ = ["DRIVE_SIGNALS", "EXTRA_ROUNDS", "EXTRA_STARTS", "KT1_FACTORS", "NOISE_SD_LIMIT", "PLACED_STARTS",
+__all__ = ["ALT_COST", "ALT_LOG", "DRIVE_SIGNALS", "EXTRA_ROUNDS", "EXTRA_STARTS", "KT1_FACTORS", "NOISE_SD_LIMIT", "PLACED_STARTS",
            "PLACE_FITS", "SHARES", "SPLIT_TARGETS", "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD", "WINDOW_STARTS",
-           "above_noise", "chain_groups", "combine", "drive_costs", "drive_of", "drive_starts", "head", "placed_starts",
+           "above_noise", "alternatives", "chain_groups", "combine", "drive_costs", "drive_of", "drive_starts", "head", "placed_starts",
            "redistributions", "resolves_belt_modes", "window_start"]

@@ -76,6 +76,31 @@ def test_a_drive_above_its_noise_is_flagged_and_only_its_groups_redrawn():
     assert np.all(np.abs(C - z) <= np.log(3.0))
 
 
+def test_an_arrangement_as_good_on_the_window_is_carried_to_the_longer_fit():
+    from identification.window_starts import ALT_COST, ALT_LOG, alternatives, chain_groups
+
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
+    names = ["+".join(g) for g in groups]
+    kt1 = names.index(chain_groups("v")[2])
+    n, S = 100, len(OUTPUTS)
+    v = [OUTPUTS.index(c) for c in DRIVE_SIGNALS["v"]]
+    # start 0: the chosen fit; 1: the first belt ×0.4, as good; 2: as good but the same
+    # arrangement; 3: another arrangement, clearly worse; 4: another, only just too much worse
+    shift = [0.0, math.log(0.4), 0.5 * ALT_LOG, math.log(3.0), math.log(2.0)]
+    above = [0.0, 0.3, 0.1, 40.0, 1.01 * ALT_COST]
+    Z = np.zeros((len(shift), len(groups)))
+    Z[:, kt1] = shift
+    r = np.ones((len(shift), n, S))
+    for k, a in enumerate(above):
+        r[k][:, v] = math.sqrt(1.0 + 2.0 * a / (n * len(v)))
+    chosen = {"other": 0, "b": 0, "h": 0, "v": 0}
+    alt = alternatives(names, groups, list(OUTPUTS), Z, r.reshape(len(shift), -1), chosen)
+    assert list(alt) == ["v"] and alt["v"][0] == 1
+    assert math.isclose(alt["v"][1], 0.3, rel_tol=1e-9)
+    Z[1, kt1] = 0.0                                             # no other arrangement left within reach
+    assert alternatives(names, groups, list(OUTPUTS), Z, r.reshape(len(shift), -1), chosen) == {}
+
+
 def test_a_drive_far_above_its_noise_is_warned_about():
     from identification.identify import DRIVE_EXCESS_WARN, fit_warnings
 
@@ -228,6 +253,9 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
             return np.zeros(0)
     monkeypatch.setattr(W, "ModePlacer", NoMode)
     monkeypatch.setattr(W.solve, "run", landscape(target))
+    # this landscape is flat in every group but drive h's motor side, so any two fits would
+    # count as arrangements the window cannot tell apart (tested on their own below)
+    monkeypatch.setattr(W, "ALT_COST", -1.0)
     # the refinement's problem is built for the first √(window·duration) seconds, given the
     # combination it starts from (identify chooses its integration steps there)
     seen = []
@@ -275,6 +303,59 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
     monkeypatch.setattr(W.solve, "run", landscape(target + 50.0))     # out of every start's reach
     z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=3.0, seed=1)
     assert len(rep["redrawn"]) == W.EXTRA_ROUNDS and list(rep["above_noise"]) == ["h"]
+
+
+def test_window_start_lets_the_longer_fit_choose_between_arrangements_the_window_cannot_tell_apart(monkeypatch):
+    """A landscape in which drive v's first belt at ×0.4 (its inertias kept) fits the window a
+    little better than the right arrangement and the first seconds far worse: both go to the longer fit, which keeps the
+    right one; the other drives are unchanged."""
+    from types import SimpleNamespace
+
+    from identification import window_starts as W
+    from identification.parametrization import group_name
+
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
+    names = [group_name(g) for g in groups]
+    kt1 = names.index(W.chain_groups("v")[2])
+    v = [OUTPUTS.index(c) for c in DRIVE_SIGNALS["v"]]
+    signals = list(OUTPUTS)
+    rec = load_recording(REC)
+    wrong, mids = math.log(0.4), []
+    chain = {d: [names.index(k) for k in W.chain_groups(d)] for d in "bhv"}
+
+    def run(prob, Z, **kw):
+        Z = np.asarray(Z, float)
+        longer = prob.rec.duration > 1.0
+        if longer:
+            mids.append(Z)
+        noise = np.random.default_rng(0).normal(size=(prob.rec.n, len(signals)))
+        R = np.repeat(noise[None], Z.shape[0], axis=0)
+        for k in range(Z.shape[0]):
+            x = Z[k, chain["v"]] - np.eye(3)[2] * wrong
+            if np.max(np.abs(x)) < 0.1:
+                R[k][:, v] *= 1.5 if longer else 0.999
+            elif np.max(np.abs(Z[k, chain["v"]])) > 0.1:
+                R[k][:, v] *= 2.0
+            for d in "bh":                          # one basin each, at the start
+                if np.max(np.abs(Z[k, chain[d]])) > 0.1:
+                    R[k][:, [OUTPUTS.index(c) for c in DRIVE_SIGNALS[d]]] *= 2.0
+        return {"Z": Z, "final": {"r": R.reshape(Z.shape[0], -1)}, "scale": np.ones(Z.shape[0]),
+                "iterations": 1, "damping": np.full(Z.shape[0], 1e-3)}
+
+    problem_at = lambda r: SimpleNamespace(rec=r, groups=groups, names=names, signals=signals,
+                                           g0=np.ones(len(groups)), m=r.n * len(signals))
+    Z0 = np.zeros((4, len(groups)))
+    Z0[1:3, kt1] = wrong
+    monkeypatch.setattr(W.solve, "run", run)
+    z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=3.0, seed=1)
+    # the window keeps the wrong one, looks again for that drive, and passes both on
+    assert abs(mids[0][0][kt1] - wrong) < 0.1
+    assert [(x["drives"], list(x["unsettled"])) for x in rep["redrawn"]] == [({}, ["v"])] * W.EXTRA_ROUNDS
+    assert list(rep["alternatives"]) == ["v"] and rep["alternatives"]["v"]["chosen"] == "alternative"
+    assert len(mids) == 1 and mids[0].shape[0] == 2
+    assert abs(z[kt1]) < 0.1
+    others = [i for i, g in enumerate(groups) if drive_of(g) != "v"]
+    np.testing.assert_array_equal(z[others], mids[0][0][others])
 
 
 def test_identify_warns_at_once_when_the_window_leaves_a_drive_above_its_noise(monkeypatch):
