@@ -216,11 +216,18 @@ def truth_report(e: dict) -> str:
             f"{n} ({g[n]['rel_std_pct']:.3g} %)" if g[n]["rel_std_pct"] is not None else f"{n} (undetermined)"
             for n in short) + "."
     for w in e.get("window_redrawn") or []:
-        drives = w["drives"]
-        s += (f" The window redrew drive{'s' if len(drives) > 1 else ''} {', '.join(drives)} ("
-              + ", ".join(f"{x:.1f}" for x in drives.values()) + " standard deviations above its noise) with "
-              f"{w['starts']} starts ({w['placed']} of them with a mode moved to the residual's peak at "
-              + ", ".join(f"{w['residual_peak_hz'][d]:.0f}" for d in drives if d in w["residual_peak_hz"]) + " Hz).")
+        drives, unsettled = w["drives"], w.get("unsettled") or {}
+        why = []
+        if drives:
+            why.append(f"drive{'s' if len(drives) > 1 else ''} {', '.join(drives)} ("
+                       + ", ".join(f"{x:.1f}" for x in drives.values()) + " standard deviations above its noise)")
+        if unsettled:
+            why.append(f"drive{'s' if len(unsettled) > 1 else ''} {', '.join(unsettled)} (another arrangement of "
+                       "its chain within " + ", ".join(f"{x:.2g}" for x in unsettled.values()) + " of its ½Σr²)")
+        s += f" The window redrew {' and '.join(why)} with {w['starts']} starts"
+        s += (f" ({w['placed']} of them with a mode moved to the residual's peak at "
+              + ", ".join(f"{w['residual_peak_hz'][d]:.0f}" for d in drives if d in w["residual_peak_hz"]) + " Hz)."
+              if w["placed"] else ".")
     it = e.get("integration")
     if it:
         s += (f" Integration: {it['substeps_per_sample']} RK4 steps per sample in the end ("

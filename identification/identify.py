@@ -501,13 +501,13 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
 SIGMA_HAT_WARN = 1.5          # overall residual level, in units of the stated noise
 SIGMA_HAT_SIGNAL_WARN = 2.0   # one signal's
 WORSE_START = 2.0             # a start whose ½χ² ends this much above the best one's
-# One drive's ½χ² this many standard deviations √(n/2) above its n/2 (noise alone: above 4 once
-# in 30 000): on a recording of tens of thousands of samples a σ̂ of 1.01 on one drive, far inside
-# the levels above, is a wrong local minimum of that drive's chain. A mirror arrangement of a
+# One drive's ½χ² this many standard deviations √(n/2) above its n/2 (noise alone: above 3 about once
+# in 740): on a recording of tens of thousands of samples a σ̂ of 1.01 on one drive, far inside
+# the levels above, is a wrong local minimum of that drive's chain. Another arrangement of a
 # chain (the intermediate shaft's inertia moved to the motor, the first belt softened) that no
 # window start left ends a few standard deviations above the noise on a 30 s recording, where the
-# right minima sit within ±2 (benchmarks/experiment_design_truths_more.json: 4.4 against −1.0 to +2.0)
-DRIVE_EXCESS_WARN = 4.0
+# right minima sit within ±2 (benchmarks/experiment_design_truths_more.json: −1.0 to +2.0)
+DRIVE_EXCESS_WARN = 3.0
 
 
 def drive_levels(groups, signals, r: np.ndarray) -> dict:

@@ -104,7 +104,7 @@ def test_an_arrangement_as_good_on_the_window_is_carried_to_the_longer_fit():
 def test_a_drive_far_above_its_noise_is_warned_about():
     from identification.identify import DRIVE_EXCESS_WARN, fit_warnings
 
-    quiet = fit_warnings(1.01, {"r": 1.0}, [10.0], 0, {"b": (1.0, 0.5), "h": (1.001, 3.0)})
+    quiet = fit_warnings(1.01, {"r": 1.0}, [10.0], 0, {"b": (1.0, 0.5), "h": (1.001, 2.5)})
     assert quiet == []
     w = fit_warnings(1.02, {"r": 1.05}, [10.0], 0, {"b": (1.0, 0.5), "h": (1.054, 2 * DRIVE_EXCESS_WARN)})
     assert len(w) == 1 and "drive h" in w[0] and "local minimum" in w[0]
