@@ -29,8 +29,8 @@ starts that go wrong on different drives can be combined:
    groups drawn within the spread around its current values (the rest), and each drive
    chosen again (the choice only improves); so is a drive whose window fits hold another
    arrangement of its chain nearly as good as its best (:func:`alternatives`), with drawn
-   starts only: half a second can leave the right arrangement and a wrong one within a few
-   tenths of each other, both near the noise, while the right basin, reached, is tens lower;
+   starts only: half a second can leave two arrangements of a chain within a few tenths of
+   each other, both near the noise, which only a longer part of the recording tells apart;
 6. on a recording much longer than the window that combination is fitted to its first
    √(window·duration) seconds (a few seconds, at a fraction of the whole recording's cost per
    iteration, where the window left each drive's groups tens of their final σ away), beside
@@ -81,10 +81,11 @@ SPLIT_TARGETS = (-0.25, -0.2, -0.15, -0.1, -0.05, 0.0, 0.05)
 # (`redrawn` in the result says by how much)
 NOISE_SD_LIMIT = 4.0
 # Half a second of a recording can leave two arrangements of a chain (the shaft's inertia moved
-# to the motor and the first belt softened, and the right one) with costs within a few tenths of
-# each other, where thirty seconds tell them apart by tens of standard deviations: a drive's
-# best distinct window fit (its chain groups this far apart in log) within this much of its best
-# ½Σr² is carried to the first seconds' fit beside it, and the drive chosen there
+# to the motor, the first belt softened) with costs within a few tenths of each other (truth seed
+# 113 of benchmarks/experiment_design_truths_more.json: 0.26), which a longer part of the
+# recording tells apart: a drive with a distinct window fit (its chain groups this far apart in
+# log) within this much of its best ½Σr² is searched again, and if such a pair is still left,
+# both go to the first seconds' fit and the drive is chosen there
 ALT_COST = 5.0
 ALT_LOG = 0.25
 DRIVE_SIGNALS = {"b": ("theta_mb", "theta", "u_b"),
@@ -266,9 +267,10 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
     """Fit the starts ``Z0`` to ``rec``'s first ``window_s`` seconds (``problem_at(rec)`` builds
     the problem, each start's prior centred on itself), combine them per drive, fit the
     redistributed combinations too and combine all, then redraw (within ``spread``) the drives
-    still above their noise; then fit the result to the first √(window_s·duration) seconds
-    (``refine_at(rec, z)`` builds that problem, given the combination ``z``; default
-    ``problem_at``): ``(z, report)``."""
+    still above their noise or left with two arrangements as good (:func:`alternatives`); then
+    fit the result to the first √(window_s·duration) seconds, beside the other arrangement of
+    any drive still so left, and choose each drive there (``refine_at(rec, z)`` builds that
+    problem, given the combination ``z``; default ``problem_at``): ``(z, report)``."""
     win = problem_at(head(rec, window_s))
     part = parallel.parts(Z0.shape[0])[1]       # both batches through one compiled function
 
