@@ -116,6 +116,13 @@ def drive_of(group) -> str | None:
     return ends.pop() if len(ends) == 1 and ends <= set(DRIVE_SIGNALS) else None
 
 
+def drive_groups(names_groups, drives) -> list[int]:
+    """The indices of the groups that belong to any of ``drives`` (a drive's letter, or a
+    collection of them; :func:`drive_of`)."""
+    drives = set(drives)
+    return [i for i, g in enumerate(names_groups) if drive_of(g) in drives]
+
+
 def drive_costs(names_groups, signals, r: np.ndarray) -> dict:
     """Each drive's ½Σr² over its own signals, ``{drive: ((K,) costs, n residuals)}``, from
     noise-scaled residuals ``r`` (K, n·S, signals in the order ``signals``); drives with no
@@ -137,7 +144,7 @@ def combine(names_groups, signals, Z: np.ndarray, r: np.ndarray, costs: np.ndarr
     z = np.array(Z[overall], float)
     chosen = {"other": overall}
     for d, (cost_d, _) in drive_costs(names_groups, signals, r).items():
-        idx = [i for i, g in enumerate(names_groups) if drive_of(g) == d]
+        idx = drive_groups(names_groups, d)
         k = int(np.argmin(np.where(np.isfinite(cost_d), cost_d, np.inf)))
         z[idx] = Z[k][idx]
         chosen[d] = k
@@ -158,7 +165,7 @@ def above_noise(names_groups, signals, r: np.ndarray, chosen: dict) -> dict:
 def drive_starts(names_groups, z: np.ndarray, drives, spread: float, n: int, rng) -> np.ndarray:
     """``n`` starts from ``z`` with the groups of each of ``drives`` drawn log-uniformly
     within ×[1/spread, spread] of their values in ``z``, the other groups kept."""
-    idx = [i for i, g in enumerate(names_groups) if drive_of(g) in drives]
+    idx = drive_groups(names_groups, drives)
     C = np.tile(np.asarray(z, float), (n, 1))
     C[:, idx] += rng.uniform(-math.log(spread), math.log(spread), size=(n, len(idx)))
     return C
@@ -190,7 +197,7 @@ def placed_starts(placer: ModePlacer, win, Z: np.ndarray, r: np.ndarray, z: np.n
         if peak is None:
             continue
         peaks[d] = peak
-        idx = np.array([i for i, g in enumerate(win.groups) if drive_of(g) == d])
+        idx = np.array(drive_groups(win.groups, d))
         split = [win.names.index(k) for k in chain_groups(d)[:2] if k in win.names]
         cost_d = np.where(np.isfinite(costs[d][0]), costs[d][0], np.inf)
         seen: list = []
@@ -317,7 +324,7 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
         alt = alternatives(win.names, win.groups, list(win.signals), Z, r, chosen)
         Zm = np.array([z] * (2 if alt else 1))
         for d, (k, _) in alt.items():
-            idx = [i for i, g in enumerate(win.groups) if drive_of(g) == d]
+            idx = drive_groups(win.groups, d)
             Zm[1, idx] = Z[k][idx]
         run = solve.run(mid, Zm, optimizer="lm", max_iter=max_iter, lr=0.0, checkpoint=None,
                         resume=False, progress=progress, callback=None, fingerprint="")
@@ -337,5 +344,5 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
 
 __all__ = ["ALT_COST", "ALT_LOG", "DRIVE_SIGNALS", "EXTRA_ROUNDS", "EXTRA_STARTS", "KT1_FACTORS", "NOISE_SD_LIMIT", "PLACED_STARTS",
            "PLACE_FITS", "SHARES", "SPLIT_TARGETS", "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD", "WINDOW_STARTS",
-           "above_noise", "alternatives", "chain_groups", "combine", "drive_costs", "drive_of", "drive_starts", "head", "placed_starts",
+           "above_noise", "alternatives", "chain_groups", "combine", "drive_costs", "drive_groups", "drive_of", "drive_starts", "head", "placed_starts",
            "redistributions", "resolves_belt_modes", "window_start"]
