@@ -20,7 +20,7 @@ damping at the three new truths where the identification ends with 19 of 24. A c
 at that truth instead of the shipped one: how many groups the experiment ``design`` makes for
 that arm determines, were the arm known.
 
-    python benchmarks/best_designs.py --case 1:all --case 4:all --case 9:all \
+    python benchmarks/best_designs.py --case 1:all --case 4:all --case 9:all --case 10:all \
         --json-out benchmarks/designs_at_truth.json
 """
 
