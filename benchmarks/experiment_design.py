@@ -224,10 +224,14 @@ def truth_report(e: dict) -> str:
         if unsettled:
             why.append(f"drive{'s' if len(unsettled) > 1 else ''} {', '.join(unsettled)} (another arrangement of "
                        "its chain within " + ", ".join(f"{x:.2g}" for x in unsettled.values()) + " of its ½Σr²)")
-        s += f" The window redrew {' and '.join(why)} with {w['starts']} starts"
+        better = w.get("improved") or {}
+        s += (f" The window redrew {' and '.join(why)} with {w['starts']} starts" if why
+              else f" The window searched every drive again with {w['starts']} drawn starts")
         s += (f" ({w['placed']} of them with a mode moved to the residual's peak at "
-              + ", ".join(f"{w['residual_peak_hz'][d]:.0f}" for d in drives if d in w["residual_peak_hz"]) + " Hz)."
-              if w["placed"] else ".")
+              + ", ".join(f"{w['residual_peak_hz'][d]:.0f}" for d in drives if d in w["residual_peak_hz"]) + " Hz)"
+              if w["placed"] else "")
+        s += (": " + ", ".join(f"drive {d}'s best window fit {x:.2g} lower in ½Σr²" for d, x in better.items()) + "."
+              if better else ".")
     it = e.get("integration")
     if it:
         s += (f" Integration: {it['substeps_per_sample']} RK4 steps per sample in the end ("

@@ -153,7 +153,8 @@ def _window_summary(window: dict) -> str:
     for x in window["redrawn"]:
         why = ([f"drives {', '.join(x['drives'])} above their noise"] if x["drives"] else []) + (
             [f"drives {', '.join(x['unsettled'])} with two arrangements as good"] if x.get("unsettled") else [])
-        out += f"; {' and '.join(why)}: {x['starts']} more starts"
+        out += f"; {' and '.join(why) or 'every drive searched again'}: {x['starts']} more starts"
+        out += "".join(f", drive {d} {gain:.3g} lower" for d, gain in (x.get("improved") or {}).items())
         out += "".join(f", drive {d}'s mode moved to its residuals' {f:.1f} Hz in {x['placed']} of them"
                        for d, f in x["residual_peak_hz"].items() if x["placed"])
     for d, a in (window.get("alternatives") or {}).items():

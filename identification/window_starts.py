@@ -18,11 +18,15 @@ starts that go wrong on different drives can be combined:
    shaft's inertia moved to the motor and the first belt softened to keep the resonance) that
    every start near it falls into, and which the redistributed starts leave;
 4. each drive's groups are chosen again among all window fits;
-5. a drive whose best window fit still leaves its signals above their noise (its half sum of
+5. every drive is searched once more, the combination fitted again from :data:`EXTRA_STARTS`
+   starts with each drive's groups drawn within the spread around its chosen fit's (a chain's
+   wrong arrangement can fit the window within its noise, and the tests below then flag
+   nothing); a drive whose best window fit still leaves its signals above their noise (its half sum of
    squares more than :data:`NOISE_SD_LIMIT` standard deviations above the ``n/2`` that noise
    alone gives, n the drive's residuals) misses a belt mode, or sits in another arrangement
    of its chain, which the starts and redistributions all missed: the combination is fitted
-   again (:data:`EXTRA_STARTS` starts, up to :data:`EXTRA_ROUNDS` rounds) from that drive's
+   again (:data:`EXTRA_STARTS` starts, up to :data:`EXTRA_ROUNDS` rounds, the first the round of
+   every drive) from that drive's
    best fits with a mode moved near the peak of the drive's residual spectrum, by its groups
    or by the split of its inertia (:mod:`identification.mode_placement`, up to
    :data:`PLACED_STARTS`) and with the drive's
@@ -66,6 +70,13 @@ WINDOW_SPREAD = 3.0
 # basin, one round of these starts found it)
 EXTRA_STARTS = 16
 EXTRA_ROUNDS = 2
+# ... and the first of those rounds runs for every drive: at truth seed 110 of
+# benchmarks/experiment_design_truths_more.json every window fit (the 8 starts and 18
+# redistributions) left the z drive's chain in another arrangement, its signals within two
+# standard deviations of their noise and the truth's basin lower, and the whole recording's fit
+# then took 56 iterations to cross from one to the other; a round of drawn starts around every
+# drive's chosen fit reaches that basin
+SEARCH_EVERY_DRIVE = True
 # Of those, the most that come from moving a mode near the residual's peak (each of the drive's
 # best PLACE_FITS distinct fits, each of its modes); the rest are drawn
 PLACED_STARTS = 8
@@ -273,8 +284,9 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
                  refine_at=None) -> tuple[np.ndarray, dict]:
     """Fit the starts ``Z0`` to ``rec``'s first ``window_s`` seconds (``problem_at(rec)`` builds
     the problem, each start's prior centred on itself), combine them per drive, fit the
-    redistributed combinations too and combine all, then redraw (within ``spread``) the drives
-    still above their noise or left with two arrangements as good (:func:`alternatives`); then
+    redistributed combinations too and combine all, then redraw (within ``spread``) every drive
+    once, and again the drives still above their noise or left with two arrangements as good
+    (:func:`alternatives`); then
     fit the result to the first √(window_s·duration) seconds, beside the other arrangement of
     any drive still so left, and choose each drive there (``refine_at(rec, z)`` builds that
     problem, given the combination ``z``; default ``problem_at``): ``(z, report)``."""
@@ -298,23 +310,30 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
     rng = np.random.default_rng(seed + 1)
     rounds = []
     placer = None
-    for _ in range(EXTRA_ROUNDS):
+    every = [d for d in DRIVE_SIGNALS if drive_groups(win.groups, d)]
+    for k in range(EXTRA_ROUNDS):
         loud = above_noise(win.groups, list(win.signals), r, chosen)
         unsure = {d: gap for d, (_, gap) in alternatives(win.names, win.groups, list(win.signals), Z, r,
                                                         chosen).items() if d not in loud}
-        if not loud and not unsure:
+        # the first round searches every drive: a chain's wrong arrangement can fit the window
+        # within its noise, below anything the two tests can flag (SEARCH_EVERY_DRIVE)
+        searched = [d for d in every if d in loud or d in unsure or (k == 0 and SEARCH_EVERY_DRIVE)]
+        if not searched:
             break
         P, peaks = np.zeros((0, Z.shape[1])), {}
         if loud:
             placer = placer or ModePlacer(win)
             P, peaks = placed_starts(placer, win, Z, r, z, chosen, loud, PLACED_STARTS)
-        X = np.concatenate([P, drive_starts(win.groups, z, set(loud) | set(unsure), spread,
-                                            EXTRA_STARTS - len(P), rng)])
+        X = np.concatenate([P, drive_starts(win.groups, z, searched, spread, EXTRA_STARTS - len(P), rng)])
+        before = {d: c[chosen[d]] for d, (c, _) in drive_costs(win.groups, list(win.signals), r).items()}
         Zx, rx, cx = fit(X)
         Z, r, costs = np.concatenate([Z, Zx]), np.concatenate([r, rx]), np.concatenate([costs, cx])
         z, chosen = combine(win.groups, list(win.signals), Z, r, costs)
-        rounds.append({"drives": loud, "unsettled": unsure, "starts": EXTRA_STARTS, "placed": int(len(P)),
-                       "residual_peak_hz": peaks})
+        after = {d: c[chosen[d]] for d, (c, _) in drive_costs(win.groups, list(win.signals), r).items()}
+        rounds.append({"drives": loud, "unsettled": unsure, "searched": searched, "starts": EXTRA_STARTS,
+                       "placed": int(len(P)), "residual_peak_hz": peaks,
+                       "improved": {d: float(before[d] - after[d]) for d in searched
+                                    if d in after and after[d] < before[d]}})
     loud = above_noise(win.groups, list(win.signals), r, chosen)
     refined, its, damping, alt, kept = None, 0, None, {}, {}
     mid_s = math.sqrt(window_s * rec.duration)

@@ -254,8 +254,10 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
     monkeypatch.setattr(W, "ModePlacer", NoMode)
     monkeypatch.setattr(W.solve, "run", landscape(target))
     # this landscape is flat in every group but drive h's motor side, so any two fits would
-    # count as arrangements the window cannot tell apart (tested on their own below)
+    # count as arrangements the window cannot tell apart, and the round that searches every
+    # drive would choose the other drives among ties (both tested on their own below)
     monkeypatch.setattr(W, "ALT_COST", -1.0)
+    monkeypatch.setattr(W, "SEARCH_EVERY_DRIVE", False)
     # the refinement's problem is built for the first √(window·duration) seconds, given the
     # combination it starts from (identify chooses its integration steps there)
     seen = []
@@ -303,6 +305,52 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
     monkeypatch.setattr(W.solve, "run", landscape(target + 50.0))     # out of every start's reach
     z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=3.0, seed=1)
     assert len(rep["redrawn"]) == W.EXTRA_ROUNDS and list(rep["above_noise"]) == ["h"]
+
+
+def test_the_window_searches_every_drive_once_and_finds_a_basin_no_start_reached(monkeypatch):
+    """A landscape in which every start and redistribution ends with drive v's first belt
+    outside the truth's basin (at ×0.37), its signals only 1 % above the noise, which neither
+    test flags: the round that searches every drive reaches it; the flat drives b and h keep
+    their choice. Without that round the drive stays where the starts left it."""
+    from types import SimpleNamespace
+
+    from identification import window_starts as W
+    from identification.parametrization import group_name
+
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
+    names = [group_name(g) for g in groups]
+    kt1 = names.index(W.chain_groups("v")[2])
+    v = [OUTPUTS.index(c) for c in DRIVE_SIGNALS["v"]]
+    signals = list(OUTPUTS)
+    rec = load_recording(REC)
+    target = -1.0
+
+    def run(prob, Z, **kw):
+        Z = np.asarray(Z, float)
+        noise = np.random.default_rng(0).normal(size=(prob.rec.n, len(signals)))
+        R = np.repeat(noise[None], Z.shape[0], axis=0)
+        for k in range(Z.shape[0]):
+            if abs(Z[k, kt1] - target) > 0.3:
+                R[k][:, v] *= 1.01
+        return {"Z": Z, "final": {"r": R.reshape(Z.shape[0], -1)}, "scale": np.ones(Z.shape[0]),
+                "iterations": 1, "damping": np.full(Z.shape[0], 1e-3)}
+
+    problem_at = lambda r: SimpleNamespace(rec=r, groups=groups, names=names, signals=signals,
+                                           g0=np.ones(len(groups)), m=r.n * len(signals))
+    Z0 = np.zeros((4, len(groups)))
+    monkeypatch.setattr(W.solve, "run", run)
+    monkeypatch.setattr(W, "ALT_COST", -1.0)      # flat but in KT1v: every pair of fits would count
+    z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=3.0, seed=1)
+    first = rep["redrawn"][0]
+    assert first["searched"] == ["b", "h", "v"] and first["drives"] == {} and first["unsettled"] == {}
+    assert len(rep["redrawn"]) == 1 and rep["above_noise"] == {}
+    assert abs(z[kt1] - target) <= 0.3 and list(first["improved"]) == ["v"] and first["improved"]["v"] > 0
+    others = [i for i, g in enumerate(groups) if drive_of(g) != "v"]
+    assert np.all(z[others] == 0.0)
+
+    monkeypatch.setattr(W, "SEARCH_EVERY_DRIVE", False)
+    z, rep = W.window_start(problem_at, rec, Z0, 0.5, max_iter=5, progress=False, spread=3.0, seed=1)
+    assert rep["redrawn"] == [] and abs(z[kt1] - target) > 0.3
 
 
 def test_window_start_lets_the_longer_fit_choose_between_arrangements_the_window_cannot_tell_apart(monkeypatch):

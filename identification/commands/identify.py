@@ -75,7 +75,8 @@ def register(subparsers, parent):
     p.add_argument("--window", type=O.nonnegative, default=None, metavar="S",
                    help="fit every start to the first S seconds first, take each drive's groups "
                         "from the start that explains that drive's signals best (also trying each "
-                        "drive's motor and shaft inertia redistributed), then fit the whole "
+                        "drive's motor and shaft inertia redistributed, and every drive searched "
+                        "once more from starts drawn around its choice), then fit the whole "
                         "recording from that combination: for fast recordings, whose belt modes "
                         "make the fit multimodal. Default: 0.5 s with 8 starts within x3 where the "
                         "recording resolves every oscillatory mode of the closed loop of the "
