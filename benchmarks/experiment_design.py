@@ -225,7 +225,9 @@ def truth_report(e: dict) -> str:
             why.append(f"drive{'s' if len(unsettled) > 1 else ''} {', '.join(unsettled)} (another arrangement of "
                        "its chain within " + ", ".join(f"{x:.2g}" for x in unsettled.values()) + " of its ½Σr²)")
         better = w.get("improved") or {}
-        s += (f" The window redrew {' and '.join(why)} with {w['starts']} starts" if why
+        rest = [d for d in w.get("searched") or [] if d not in drives and d not in unsettled]
+        s += (f" The window redrew {' and '.join(why)}" + (f", and drive{'s' if len(rest) > 1 else ''} "
+              f"{', '.join(rest)} with it," if rest else "") + f" with {w['starts']} starts" if why
               else f" The window searched every drive again with {w['starts']} drawn starts")
         s += (f" ({w['placed']} of them with a mode moved to the residual's peak at "
               + ", ".join(f"{w['residual_peak_hz'][d]:.0f}" for d in drives if d in w["residual_peak_hz"]) + " Hz)"

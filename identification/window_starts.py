@@ -25,8 +25,8 @@ starts that go wrong on different drives can be combined:
    squares more than :data:`NOISE_SD_LIMIT` standard deviations above the ``n/2`` that noise
    alone gives, n the drive's residuals) misses a belt mode, or sits in another arrangement
    of its chain, which the starts and redistributions all missed: the combination is fitted
-   again (:data:`EXTRA_STARTS` starts, up to :data:`EXTRA_ROUNDS` rounds, the first the round of
-   every drive) from that drive's
+   again (:data:`EXTRA_STARTS` starts, up to :data:`EXTRA_ROUNDS` rounds counting the one
+   for every drive) from that drive's
    best fits with a mode moved near the peak of the drive's residual spectrum, by its groups
    or by the split of its inertia (:mod:`identification.mode_placement`, up to
    :data:`PLACED_STARTS`) and with the drive's
