@@ -307,11 +307,11 @@ def test_window_start_redraws_the_drive_every_start_missed(monkeypatch):
     assert len(rep["redrawn"]) == W.EXTRA_ROUNDS and list(rep["above_noise"]) == ["h"]
 
 
-def test_the_window_searches_every_drive_once_and_finds_a_basin_no_start_reached(monkeypatch):
-    """A landscape in which every start and redistribution ends with drive v's first belt
-    outside the truth's basin (at ×0.37), its signals only 1 % above the noise, which neither
-    test flags: the round that searches every drive reaches it; the flat drives b and h keep
-    their choice. Without that round the drive stays where the starts left it."""
+def _same_noise_landscape(scale_rows):
+    """The 24 base groups and the pieces of a window_start landscape in which every fit ends
+    where it starts with the same noise, each fit's residual columns scaled by
+    ``scale_rows(prob, Z, R)`` (in place): ``(groups, names, kt1, v, signals, rec, problem_at,
+    run)``, ``kt1`` drive v's first belt, ``v`` its signals' columns."""
     from types import SimpleNamespace
 
     from identification import window_starts as W
@@ -323,20 +323,34 @@ def test_the_window_searches_every_drive_once_and_finds_a_basin_no_start_reached
     v = [OUTPUTS.index(c) for c in DRIVE_SIGNALS["v"]]
     signals = list(OUTPUTS)
     rec = load_recording(REC)
-    target = -1.0
 
     def run(prob, Z, **kw):
         Z = np.asarray(Z, float)
         noise = np.random.default_rng(0).normal(size=(prob.rec.n, len(signals)))
         R = np.repeat(noise[None], Z.shape[0], axis=0)
-        for k in range(Z.shape[0]):
-            if abs(Z[k, kt1] - target) > 0.3:
-                R[k][:, v] *= 1.01
+        scale_rows(prob, Z, R)
         return {"Z": Z, "final": {"r": R.reshape(Z.shape[0], -1)}, "scale": np.ones(Z.shape[0]),
                 "iterations": 1, "damping": np.full(Z.shape[0], 1e-3)}
 
     problem_at = lambda r: SimpleNamespace(rec=r, groups=groups, names=names, signals=signals,
                                            g0=np.ones(len(groups)), m=r.n * len(signals))
+    return groups, names, kt1, v, signals, rec, problem_at, run
+
+
+def test_the_window_searches_every_drive_once_and_finds_a_basin_no_start_reached(monkeypatch):
+    """A landscape in which every start and redistribution ends with drive v's first belt
+    outside the truth's basin (at ×0.37), its signals only 1 % above the noise, which neither
+    test flags: the round that searches every drive reaches it; the flat drives b and h keep
+    their choice. Without that round the drive stays where the starts left it."""
+    from identification import window_starts as W
+
+    target = -1.0
+
+    def outside(prob, Z, R):
+        for k in range(Z.shape[0]):
+            if abs(Z[k, kt1] - target) > 0.3:
+                R[k][:, v] *= 1.01
+    groups, names, kt1, v, signals, rec, problem_at, run = _same_noise_landscape(outside)
     Z0 = np.zeros((4, len(groups)))
     monkeypatch.setattr(W.solve, "run", run)
     monkeypatch.setattr(W, "ALT_COST", -1.0)      # flat but in KT1v: every pair of fits would count
@@ -357,27 +371,14 @@ def test_window_start_lets_the_longer_fit_choose_between_arrangements_the_window
     """A landscape in which drive v's first belt at ×0.4 (its inertias kept) fits the window a
     little better than the right arrangement and the first seconds far worse: both go to the longer fit, which keeps the
     right one; the other drives are unchanged."""
-    from types import SimpleNamespace
-
     from identification import window_starts as W
-    from identification.parametrization import group_name
 
-    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
-    names = [group_name(g) for g in groups]
-    kt1 = names.index(W.chain_groups("v")[2])
-    v = [OUTPUTS.index(c) for c in DRIVE_SIGNALS["v"]]
-    signals = list(OUTPUTS)
-    rec = load_recording(REC)
-    wrong, mids = math.log(0.4), []
-    chain = {d: [names.index(k) for k in W.chain_groups(d)] for d in "bhv"}
+    wrong, mids, chain = math.log(0.4), [], {}
 
-    def run(prob, Z, **kw):
-        Z = np.asarray(Z, float)
+    def arrangements(prob, Z, R):
         longer = prob.rec.duration > 1.0
         if longer:
             mids.append(Z)
-        noise = np.random.default_rng(0).normal(size=(prob.rec.n, len(signals)))
-        R = np.repeat(noise[None], Z.shape[0], axis=0)
         for k in range(Z.shape[0]):
             x = Z[k, chain["v"]] - np.eye(3)[2] * wrong
             if np.max(np.abs(x)) < 0.1:
@@ -387,11 +388,8 @@ def test_window_start_lets_the_longer_fit_choose_between_arrangements_the_window
             for d in "bh":                          # one basin each, at the start
                 if np.max(np.abs(Z[k, chain[d]])) > 0.1:
                     R[k][:, [OUTPUTS.index(c) for c in DRIVE_SIGNALS[d]]] *= 2.0
-        return {"Z": Z, "final": {"r": R.reshape(Z.shape[0], -1)}, "scale": np.ones(Z.shape[0]),
-                "iterations": 1, "damping": np.full(Z.shape[0], 1e-3)}
-
-    problem_at = lambda r: SimpleNamespace(rec=r, groups=groups, names=names, signals=signals,
-                                           g0=np.ones(len(groups)), m=r.n * len(signals))
+    groups, names, kt1, v, signals, rec, problem_at, run = _same_noise_landscape(arrangements)
+    chain.update({d: [names.index(k) for k in W.chain_groups(d)] for d in "bhv"})
     Z0 = np.zeros((4, len(groups)))
     Z0[1:3, kt1] = wrong
     monkeypatch.setattr(W.solve, "run", run)
