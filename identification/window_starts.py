@@ -362,6 +362,6 @@ def window_start(problem_at, rec, Z0: np.ndarray, window_s: float, *, max_iter: 
 
 
 __all__ = ["ALT_COST", "ALT_LOG", "DRIVE_SIGNALS", "EXTRA_ROUNDS", "EXTRA_STARTS", "KT1_FACTORS", "NOISE_SD_LIMIT", "PLACED_STARTS",
-           "PLACE_FITS", "SHARES", "SPLIT_TARGETS", "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD", "WINDOW_STARTS",
+           "PLACE_FITS", "SEARCH_EVERY_DRIVE", "SHARES", "SPLIT_TARGETS", "WINDOW_MAX_ITER", "WINDOW_S", "WINDOW_SPREAD", "WINDOW_STARTS",
            "above_noise", "alternatives", "chain_groups", "combine", "drive_costs", "drive_groups", "drive_of", "drive_starts", "head", "placed_starts",
            "redistributions", "resolves_belt_modes", "window_start"]
