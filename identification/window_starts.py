@@ -70,12 +70,11 @@ WINDOW_SPREAD = 3.0
 # basin, one round of these starts found it)
 EXTRA_STARTS = 16
 EXTRA_ROUNDS = 2
-# ... and the first of those rounds runs for every drive: at truth seed 110 of
-# benchmarks/experiment_design_truths_more.json every window fit (the 8 starts and 18
-# redistributions) left the z drive's chain in another arrangement, its signals within two
-# standard deviations of their noise and the truth's basin lower, and the whole recording's fit
-# then took 56 iterations to cross from one to the other; a round of drawn starts around every
-# drive's chosen fit reaches that basin
+# ... and the first of those rounds runs for every drive: a chain's wrong arrangement can fit the
+# window within its noise (truth seed 110 of benchmarks/experiment_design_truths_more.json: the
+# z drive flagged by neither test, the round lowers its best window fit by 20 in ½Σr², a basin
+# none of the 8 starts and 18 redistributions had reached; the whole recording's fit from the
+# other one took 56 iterations, benchmarks/step_extension.json)
 SEARCH_EVERY_DRIVE = True
 # Of those, the most that come from moving a mode near the residual's peak (each of the drive's
 # best PLACE_FITS distinct fits, each of its modes); the rest are drawn
