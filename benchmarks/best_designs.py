@@ -18,10 +18,13 @@ voltages against their limits, and its bound with the duration ×4, encoders 4×
 damping at the three new truths where the identification ends with 19 of 24. A case
 ``TRUTH:all`` is the design over all 24 groups (``robotau design``'s default criterion) computed
 at that truth instead of the shipped one: how many groups the experiment ``design`` makes for
-that arm determines, were the arm known.
+that arm determines, were the arm known; a case ``TRUTH:count`` the design for the most groups
+within 2 % (``robotau design --criterion count``) at that truth.
 
     python benchmarks/best_designs.py --case 1:all --case 4:all --case 9:all --case 10:all \
         --json-out benchmarks/designs_at_truth.json
+    python benchmarks/best_designs.py --case 1:count --case 4:count --case 9:count --case 10:count \
+        --json-out benchmarks/counts_at_truth.json
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ from identification.optimal_design import design  # noqa: E402
 DEFAULT_CASES = ("shipped:c2b", "shipped:c2h", "shipped:c2v",
                  "1:cmh+c1h", "1:cmv+c1v", "4:cmh+c1h", "4:cmv+c1v", "9:cmh+c1h", "9:cmv+c1v")
 ALL = "all"          # a case TRUTH:all is the D-design over all 24 groups at that truth
+COUNT = "count"      # a case TRUTH:count the design for the most groups within 2 % there
 TRUTHS_JSON = ROOT / "benchmarks" / "experiment_design_truths.json"
 
 
@@ -64,9 +68,10 @@ def designed_bound(truth: str, group: str) -> float | None:
     return None if row is None else row["as designed"]
 
 
-def all_groups(p, opts) -> dict:
-    """The regularised D-design (``robotau design``'s default) computed at ``p`` itself."""
-    d = design(p, opts, progress=False)
+def all_groups(p, opts, criterion: str = "D") -> dict:
+    """The design over all 24 groups (``robotau design``'s default criterion, or ``criterion``)
+    computed at ``p`` itself."""
+    d = design(p, dataclasses.replace(opts, criterion=criterion), progress=False)
     b = dict(zip(d["names"], (100 * d["after"]).tolist()))
     return {"wall_s": d["wall_s"], "n_within_2pct": sum(v <= 100 * TARGET_REL_STD for v in b.values()),
             "bound_pct_all": b, "integration": d["integration"]}
@@ -89,7 +94,7 @@ def table(res: dict) -> str:
     """The cases as a markdown table: the group's bound [%] in the designed experiment, in the best
     one for it, with the speed limits ×F, and the best one's with each resource changed; its own
     drive's peak reference speed and simulated voltage against their limits."""
-    targeted = [c for c in res["cases"] if c["group"] != ALL]
+    targeted = [c for c in res["cases"] if c["group"] not in (ALL, COUNT)]
     rows = [] if not targeted else ["| truth | group | designed | best for it | groups within 2 % in it | speed limits ×F "
             "| duration ×4 | encoders 4× finer | ADC noise ÷4 | all three | its drive's peak reference speed, voltage |",
             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
@@ -104,9 +109,12 @@ def table(res: dict) -> str:
                     + f" | {fmt(lim['duration x4'])} | {fmt(lim['encoders /4'])} | {fmt(lim['voltage noise /4'])} | "
                     f"{fmt(lim['all three'])} | {b['max_speed'][j] / b['speed_limit'][j]:.0%} of its speed limit, "
                     f"{b['peak_voltage_fraction'][j]:.0%} of Umax |")
-    at_truth = [c for c in res["cases"] if c["group"] == ALL]
-    if at_truth:
-        rows += ([""] if rows else []) + ["| truth | D-design at that truth: groups within 2 % | short of 2 % [%] |", "|---|---:|---|"]
+    for kind, title in ((ALL, "D-design"), (COUNT, "design for the most groups")):
+        at_truth = [c for c in res["cases"] if c["group"] == kind]
+        if not at_truth:
+            continue
+        rows += ([""] if rows else []) + [f"| truth | {title} at that truth: groups within 2 % | short of 2 % [%] |",
+                                          "|---|---:|---|"]
         rows += [f"| {c['truth']} | {c['best']['n_within_2pct']} | "
                  + ", ".join(f"{n} {fmt(v)}" for n, v in c["best"]["bound_pct_all"].items()
                              if v > 100 * TARGET_REL_STD) + " |" for c in at_truth]
@@ -131,9 +139,10 @@ def main(argv=None) -> int:
         p = shipped if truth == "shipped" else E.new_truth(shipped, 100 + int(truth))
         t0 = time.perf_counter()
         entry = {"truth": truth if truth == "shipped" else 100 + int(truth), "group": group}
-        if group == ALL:
-            entry["best"] = all_groups(p, opts)
-            said = f"the D-design at that truth, {entry['best']['n_within_2pct']} groups within 2 %"
+        if group in (ALL, COUNT):
+            entry["best"] = all_groups(p, opts, "D" if group == ALL else COUNT)
+            said = (f"the {'D-design' if group == ALL else 'design for the most groups'} at that truth, "
+                    f"{entry['best']['n_within_2pct']} groups within 2 %")
         else:
             entry.update(designed_bound_pct=designed_bound(truth, group), best=one(p, opts, group))
             if a.faster:

@@ -3,15 +3,17 @@ experiment designed at that identification's result for a group it leaves short 
 (``robotau design --params R.json --target GROUP``), recorded at the same truth and identified
 from the same start.
 
-    python benchmarks/sequential_design.py [--truth 4] [--target cmh+c1h] [--seeds N]
-                                           [--json-out benchmarks/sequential_design.json]
+    python benchmarks/sequential_design.py [--truth 4] [--target cmh+c1h | --criterion count]
+                                           [--seeds N] [--json-out benchmarks/sequential_design.json]
 
 TRUTH k is the new truth of ``benchmarks/experiment_design.py`` with numpy seed 100 + k; the
 first experiment, its recording (noise seed 200 + k) and the start (seed 300 + k, every group
 off by a log-uniform factor in [1/3, 3]) are that benchmark's, so its first identification
 repeats that benchmark's for truth k. The second experiment is designed with the same options
 (30 s at 1 kHz, 15 periods, the sampled PID at 1 ms, 8192-count motor encoders) at the first
-identification's estimate, the truth unknown to it; its recording has noise seed 400 + k.
+identification's estimate, the truth unknown to it, for ``--target`` alone or, with
+``--criterion count``, for the most groups within 2 % (``robotau design --criterion count``);
+its recording has noise seed 400 + k.
 Reported for each identification: the groups within 2 % relative σ and each one's error
 against its truth; and the Cramér–Rao bound at the truth of the first experiment, the second,
 and the two together (the sum of their Fisher matrices: what one identification of both
@@ -61,6 +63,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--truth", type=int, default=4)
     ap.add_argument("--target", default="cmh+c1h")
+    ap.add_argument("--criterion", choices=("count",), default=None,
+                    help="design the second experiment for the most groups within 2 %% instead of --target")
     ap.add_argument("--seeds", type=int, default=0)
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "sequential_design.json"))
     a = ap.parse_args(argv)
@@ -73,7 +77,9 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="robotau-sequential-"))
     res = {"command": "python benchmarks/sequential_design.py " + " ".join(argv or sys.argv[1:]),
            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-           "truth_seed": 100 + k, "target": a.target}
+           "truth_seed": 100 + k}
+    second = {"criterion": a.criterion} if a.criterion else {"target": a.target}
+    res.update(second)
 
     d1 = design(shipped, opts, progress=True)
     names = d1["names"]
@@ -84,10 +90,14 @@ def main(argv=None) -> int:
     print(f"first: {f['n_within_2pct']}/24 within 2 %, identify {f['identify_wall_s']:.0f} s", flush=True)
 
     p_first = load_params(tmp / "r1.json")
-    d2 = design(p_first, dataclasses.replace(opts, target=a.target), progress=True)
-    i = names.index(a.target)
-    res["second"] = {"design_wall_s": d2["wall_s"], "designed_bound_pct_at_estimate": float(100 * d2["after"][i]),
-                     "design_integration": d2["integration"]}
+    d2 = design(p_first, dataclasses.replace(opts, **second), progress=True)
+    at_estimate = 100 * d2["after"]
+    res["second"] = {"design_wall_s": d2["wall_s"], "design_integration": d2["integration"]}
+    if a.criterion:
+        res["second"].update(designed_n_within_2pct_at_estimate=int(np.sum(at_estimate <= 100 * TARGET_REL_STD)),
+                             designed_bound_pct_at_estimate=dict(zip(names, at_estimate.tolist())))
+    else:
+        res["second"]["designed_bound_pct_at_estimate"] = float(at_estimate[names.index(a.target)])
     csv2 = E.record(p_true, d2["experiment"], opts, seed=400 + k, path=tmp / "rec2.csv")
     res["second"].update(identified(csv2, p_true, start, names, tmp / "r2.json"))
     s = res["second"]

@@ -109,7 +109,7 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
             "integration": res.get("integration"),
             "reference": res["trajectory"].to_json(),
             "voltage": None if volt is None else volt.to_json(),
-            "criterion": _criterion(o.target),
+            "criterion": _criterion(o.target, o.criterion),
             "limits": {"joint_margin_fraction": o.margin, "max_speed": list(o.max_speed),
                        "voltage_fraction": o.voltage_fraction},
             "feasibility": res["feasibility"],
@@ -122,14 +122,21 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
     return path, side
 
 
-def _criterion(target: str | None) -> str:
+def _criterion(target: str | None, criterion: str = "D") -> str:
     if target is not None:
         return (f"best for {target} alone: minimise log [(F + I)^-1]_tt, t = {target}, F the Fisher "
                 "information of the noise-scaled outputs in the log groups, the other groups unknown too")
-    return (f"D-optimal, regularised at {100 * TARGET_REL_STD:g} % relative std: "
-            "maximise sum_i log(lambda_i(F) + 1/s^2), F the Fisher information of the "
-            "noise-scaled outputs in the log groups (a direction within s counts as "
-            "log lambda_i, one far short of it hardly at all)")
+    d = (f"D-optimal, regularised at {100 * TARGET_REL_STD:g} % relative std: "
+         "maximise sum_i log(lambda_i(F) + 1/s^2), F the Fisher information of the "
+         "noise-scaled outputs in the log groups (a direction within s counts as "
+         "log lambda_i, one far short of it hardly at all)")
+    if criterion == "D":
+        return d
+    from .optimal_design import COUNT_WIDTH
+
+    return (f"the most groups within {100 * TARGET_REL_STD:g} % relative std: maximise "
+            f"sum_i logistic((log s - log s_i)/{COUNT_WIDTH:g}) + the mean of the {d[0].lower() + d[1:]}, "
+            "s_i^2 = [(F + I)^-1]_ii")
 
 
 def _pct(x) -> float | None:

@@ -32,6 +32,19 @@ shafts' damping c2); the floor takes that weight away from directions far short 
 target. The worst Cramér–Rao bound
 is not differentiable where the worst group changes.
 
+With ``criterion="count"`` the design maximises instead how many groups it brings within the
+target, softly, with the same D-criterion as the tie-break:
+
+    maximise  Σᵢ σ((log s − log sᵢ)/w) + mean_i log(λᵢ(F) + 1/s²),   sᵢ² = [(F + I)⁻¹]ᵢᵢ
+
+(σ the logistic function, w = :data:`COUNT_WIDTH`: a group's term goes from 0 to 1 as its
+bound sᵢ crosses s, within about ±2w in log). Its gradient is the largest for the groups whose
+bound lies near the target, and nearly nothing for the groups far inside it or far short of
+it; the D term keeps those from being given up for nothing. Designed at an identification's
+result, it is the experiment that brings the most groups within 2 % at that arm: the regularised
+D-design spreads its information over every direction, which is what a first experiment, at
+an arm known only roughly, needs.
+
 With ``target`` (a group's name) the design is instead the best one for that group alone, the
 other 23 unknown too (Dₛ-optimal for one parameter):
 
@@ -101,6 +114,11 @@ PENALTY = 1e4
 STEP_CHECK_REACH = 3.0
 STEP_CHECK_RTOL = 0.05
 STEP_CHECK_DOUBLINGS = 3
+CRITERIA = ("D", "count")
+# The soft count's width in log bound: a group counts half at the target, nearly fully 20 %
+# inside it; narrow enough that the groups far short of it (the intermediate shafts' damping,
+# 3-20x the target) pull nothing away from the groups near it.
+COUNT_WIDTH = 0.2
 
 
 @dataclass
@@ -119,6 +137,7 @@ class DesignOptions:
     highpass_hz: float | None = None              # the information of residuals high-passed above this
     repeats: int = N_REPEATS                      # simulated repeats for the predicted spread (0: none)
     target: str | None = None                     # a group's name: the design best for it alone
+    criterion: str = "D"                          # "D" or "count" (the most groups within 2 %)
     seed: int = 0
     record: RecordOptions = field(default_factory=RecordOptions)   # controller gains, sensors, noise
 
@@ -135,14 +154,19 @@ def _fourier(a, b, period, centre, t):
     return q, qd, (a, b, centre)
 
 
-def information(F: jax.Array, target: int | None = None) -> jax.Array:
+def information(F: jax.Array, target: int | None = None, criterion: str = "D") -> jax.Array:
     """The design's criterion of a ``(P, P)`` Fisher matrix in the log groups, to be maximised:
-    mean_i log(λᵢ(F) + 1/s²) (s = 2 %), or with ``target`` t, −½ log [(F + I)⁻¹]ₜₜ."""
-    if target is None:
-        lam = jnp.linalg.eigvalsh(F)
-        return jnp.mean(jnp.log(jnp.maximum(lam, 0.0) + 1.0 / TARGET_REL_STD ** 2))
-    e = jnp.zeros(F.shape[0], F.dtype).at[target].set(1.0)
-    return -0.5 * jnp.log(e @ jnp.linalg.solve(F + jnp.eye(F.shape[0], dtype=F.dtype), e))
+    mean_i log(λᵢ(F) + 1/s²) (s = 2 %); with ``criterion="count"`` that plus
+    Σᵢ σ((log s − log sᵢ)/w), sᵢ² = [(F + I)⁻¹]ᵢᵢ; with ``target`` t, −½ log [(F + I)⁻¹]ₜₜ."""
+    eye = jnp.eye(F.shape[0], dtype=F.dtype)
+    if target is not None:
+        return -0.5 * jnp.log(eye[target] @ jnp.linalg.solve(F + eye, eye[target]))
+    lam = jnp.linalg.eigvalsh(F)
+    d = jnp.mean(jnp.log(jnp.maximum(lam, 0.0) + 1.0 / TARGET_REL_STD ** 2))
+    if criterion == "D":
+        return d
+    log_bound = 0.5 * jnp.log(jnp.diag(jnp.linalg.solve(F + eye, eye)))
+    return jnp.sum(jax.nn.sigmoid((math.log(TARGET_REL_STD) - log_bound) / COUNT_WIDTH)) + d
 
 
 class _Design:
@@ -177,6 +201,12 @@ class _Design:
             raise ValueError(f"design: --target {opts.target}: not a base group (one of "
                              f"{', '.join(names)})")
         self.target = None if opts.target is None else names.index(opts.target)
+        if opts.criterion not in CRITERIA:
+            raise ValueError(f"design: --criterion {opts.criterion}: one of {', '.join(CRITERIA)}")
+        if opts.target is not None and opts.criterion != "D":
+            raise ValueError(f"design: --target {opts.target} and --criterion {opts.criterion}: the "
+                             "design for one group has its own criterion; give one of the two")
+        self.criterion = opts.criterion
         self.lo = np.array([p.theta_min, p.r_min, p.z_min])
         self.hi = np.array([p.theta_max, p.r_max, p.z_max])
         self.freqs = jnp.asarray(Multisine.lines(self.period, opts.sample_rate))
@@ -299,8 +329,9 @@ class _Design:
 
     def objective(self, a, b, v=None):
         F, y = self.fisher(a, b, v)
-        info = information(F * self.opts.periods, self.target)
-        return -info + self.penalty(a, b, y), (info, y)
+        F = F * self.opts.periods
+        info = information(F, self.target, self.criterion)
+        return -info + self.penalty(a, b, y), (info, y, F)
 
     def feasibility(self, a, b, y) -> dict:
         q, qd, _ = _fourier(a, b, self.period, self.centre, self.t)
@@ -363,13 +394,49 @@ def predicted_spread(p: Params, opts: DesignOptions, experiment: Experiment) -> 
     return corrected(z, covariance(J, r), rep)[1]
 
 
+def _adam(d: _Design, x: dict, scale, opts: DesignOptions, bar, hist: list,
+          t0: float) -> tuple[tuple | None, dict]:
+    """``opts.iterations`` of Adam on the design's criterion from ``x``: the best feasible
+    iterate ``(rank, x)`` (None if none was feasible) and the last iterate's feasibility. The
+    rank is the criterion's value or, for the count, the groups within the target first (the
+    soft count's value can rise while a group slips past the target)."""
+    import optax
+
+    def loss(x):
+        return d.objective(x["a"] * scale, x["b"] * scale, x.get("v"))
+
+    step_fn = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    opt = optax.adam(opts.learning_rate)
+    state = opt.init(x)
+    best, feas = None, {}
+    for it in range(opts.iterations):
+        (val, (info, y, F)), g = step_fn(x)
+        val, info = float(val), float(info)
+        feas = d.feasibility(x["a"] * scale, x["b"] * scale, y)
+        ok = feas["inside_limits"] and feas["saturated_fraction"] < 0.05 and all(
+            s <= v * (1 + 1e-6) for s, v in zip(feas["max_speed"], opts.max_speed))
+        within = int(np.sum(crb(np.asarray(F)) <= TARGET_REL_STD))
+        hist.append({"iteration": it, "objective": val, "information": info,
+                     "within_target": within, "feasible": ok, "elapsed_s": time.perf_counter() - t0})
+        rank = (within, info) if opts.criterion == "count" and opts.target is None else (info,)
+        if ok and (best is None or rank > best[0]):
+            best = (rank, x)
+        if not all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(g)):
+            log(f"design: non-finite gradient at iteration {it}; stopping with the best so far")
+            break
+        upd, state = opt.update(g, state, x)
+        x = optax.apply_updates(x, upd)
+        bar.update(1)
+        bar.set_postfix_str(f"information {info:.4g}  within 2 % {within}  feasible {ok}")
+    return best, feas
+
+
 def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = True) -> dict:
-    """The experiment maximising the regularised D-criterion: ``{"trajectory", "before",
+    """The experiment maximising the design's criterion (``opts.criterion``, or the bound of
+    ``opts.target``): ``{"trajectory", "before",
     "after", "after_repeats", "history", "feasibility", "wall_s"}`` (before/after: the
     Cramér–Rao relative σ of every group for the whole experiment, at the starting and the
     designed excitation; after_repeats: :func:`predicted_spread` of the designed one, or None)."""
-    import optax
-
     opts = opts or DesignOptions()
     t0 = time.perf_counter()
     period_n = int(round(opts.duration / opts.periods * opts.sample_rate)) + 1
@@ -382,33 +449,10 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
         x["v"] = d.init_voltage()
     v0 = x.get("v")
 
-    def loss(x):
-        return d.objective(x["a"] * scale, x["b"] * scale, x.get("v"))
-
-    step_fn = jax.jit(jax.value_and_grad(loss, has_aux=True))
-    opt = optax.adam(opts.learning_rate)
-    state = opt.init(x)
-    hist = []
+    hist: list[dict] = []
     bar = progress_bar(opts.iterations, "design", enabled=progress)
-    best = None
     try:
-        for it in range(opts.iterations):
-            (val, (info, y)), g = step_fn(x)
-            val, info = float(val), float(info)
-            feas = d.feasibility(x["a"] * scale, x["b"] * scale, y)
-            ok = feas["inside_limits"] and feas["saturated_fraction"] < 0.05 and all(
-                s <= v * (1 + 1e-6) for s, v in zip(feas["max_speed"], opts.max_speed))
-            hist.append({"iteration": it, "objective": val, "information": info, "feasible": ok,
-                         "elapsed_s": time.perf_counter() - t0})
-            if ok and (best is None or info > best[0]):
-                best = (info, x)
-            if not all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(g)):
-                log(f"design: non-finite gradient at iteration {it}; stopping with the best so far")
-                break
-            upd, state = opt.update(g, state, x)
-            x = optax.apply_updates(x, upd)
-            bar.update(1)
-            bar.set_postfix_str(f"information {info:.4g}  feasible {ok}")
+        best, feas = _adam(d, x, scale, opts, bar, hist, t0)
     finally:
         bar.close()
     if best is None:
@@ -453,4 +497,4 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
             "wall_s": time.perf_counter() - t0, "options": opts}
 
 
-__all__ = ["DesignOptions", "design", "information", "predicted_spread", "quantization_drift", "recording_options"]
+__all__ = ["CRITERIA", "COUNT_WIDTH", "DesignOptions", "design", "information", "predicted_spread", "quantization_drift", "recording_options"]

@@ -237,6 +237,9 @@ def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
     assert rc == 2 and "--margin" in d["error"]
     rc, d = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "exc.csv"), "--target", "KT9b")
     assert rc == 2 and "--target KT9b" in d["error"] and "cmh+c1h" in d["error"]
+    rc, d = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "exc.csv"), "--target", "c2h",
+                    "--criterion", "count")
+    assert rc == 2 and "--target c2h" in d["error"] and "--criterion count" in d["error"]
     lonely = tmp_path / "lonely.csv"
     lonely.write_text("t,theta_ref,r_ref,z_ref\n0,1,0.5,0.5\n")
     rc, d = run_cli("record", "--params", str(TRUTH), "--excitation", str(lonely),
@@ -403,10 +406,39 @@ def test_the_design_criterion_and_the_criterion_for_one_group():
     from identification.optimal_design import _Design
 
     stub = SimpleNamespace(fisher=lambda a, b, v: (jnp.asarray(F), None), opts=SimpleNamespace(periods=3),
-                           target=t, penalty=lambda a, b, y: 0.0)
-    val, (info, _) = _Design.objective(stub, None, None)
+                           target=t, criterion="D", penalty=lambda a, b, y: 0.0)
+    val, (info, _, F3) = _Design.objective(stub, None, None)
+    assert np.asarray(F3) == pytest.approx(3 * F, rel=1e-12)
     assert float(info) == pytest.approx(float(information(jnp.asarray(3 * F), t)), rel=1e-12)
     assert float(val) == pytest.approx(-float(info), rel=1e-12)
+
+
+def test_the_count_criterion_pulls_hardest_on_the_groups_near_the_target():
+    """The soft count of groups within 2 % (plus the D-criterion) is what its docstring states;
+    its gradient in each group's log information is the largest for a group bounded at the
+    target; for one far inside it or far short of it the count adds next to nothing to the D
+    term's (which weighs the best-determined group the most)."""
+    from identification.optimal_design import COUNT_WIDTH, DesignOptions, _Design, information
+    from robotau_jax.params import load_params
+
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(5, 5))
+    F = A @ A.T * 3e3
+    var = np.diag(np.linalg.inv(F + np.eye(5)))
+    soft = 1 / (1 + np.exp(-(np.log(0.02) - 0.5 * np.log(var)) / COUNT_WIDTH))
+    assert float(information(jnp.asarray(F), criterion="count")) == pytest.approx(
+        soft.sum() + float(information(jnp.asarray(F))), rel=1e-12)
+    # three separate groups bounded at 0.2 %, 2 % and 20 %
+    bound = np.array([0.002, 0.02, 0.2])
+    logF = jnp.log(1.0 / bound ** 2 - 1.0)
+    g_count = np.asarray(jax.grad(lambda x: information(jnp.diag(jnp.exp(x)), criterion="count"))(logF))
+    g_d = np.asarray(jax.grad(lambda x: information(jnp.diag(jnp.exp(x))))(logF))
+    soft_part = g_count - g_d
+    assert soft_part[1] > 1e3 * max(abs(soft_part[0]), abs(soft_part[2]))
+    assert g_d[0] > g_d[1] > g_d[2]                      # the D term: the best-determined the most
+    assert g_count[1] > g_count[0] > g_count[2]          # the count: the group at the target
+    with pytest.raises(ValueError, match="--criterion E"):
+        _Design(load_params(TRUTH), DesignOptions(criterion="E"), np.arange(11) / 1000.0)
 
 
 def test_the_bound_is_computed_with_integration_steps_it_does_not_depend_on():

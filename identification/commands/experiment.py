@@ -14,7 +14,8 @@ def register(subparsers, parent):
         help="design an identification experiment (reference + drive voltage) by gradient through the closed loop",
         description="Optimises a Fourier-series reference per joint and, with a sampled-data "
                     "controller, a multisine voltage added on each drive, for the D-optimal "
-                    "criterion regularised at 2 % relative std of the 24 base groups, under the "
+                    "criterion regularised at 2 % relative std of the 24 base groups (or the most "
+                    "groups within 2 %, --criterion count), under the "
                     "joint limits (with a margin), speed limits and the voltage limit. Writes "
                     "EXC.csv (the signals a controller replays) and EXC.json (the series, the "
                     "predicted Cramer-Rao standard deviation of every group before and after).")
@@ -50,6 +51,11 @@ def register(subparsers, parent):
                    help="for a controller on quantized encoders once per sample: the σ identify "
                         "will report, from N simulated repeats of the designed experiment (default "
                         "64; 0: the Cramer-Rao bound only)")
+    p.add_argument("--criterion", choices=("D", "count"), default="D",
+                   help="D (default): the D-optimal criterion regularised at 2 %%, information spread "
+                        "over every group, for an arm known roughly; count: the most groups within "
+                        "2 %% at --params (a soft count, D as the tie-break), for an experiment "
+                        "designed at an identification's result")
     p.add_argument("--target", default=None, metavar="GROUP",
                    help="design the experiment best for this base group alone (e.g. cmh+c1h), the "
                         "others unknown too, instead of the regularised D-criterion over all 24: the "
@@ -69,6 +75,9 @@ def cmd_design(args):
 
     if Path(args.out).suffix.lower() != ".csv":
         raise CLIError(f"--out {args.out}: expected a .csv path (the sidecar gets the same stem, .json)")
+    if args.target is not None and args.criterion != "D":
+        raise CLIError(f"--target {args.target} and --criterion {args.criterion}: the design for one "
+                       "group has its own criterion; give one of the two")
     if args.margin >= 0.5:
         raise CLIError(f"--margin {args.margin:g}: must be below 0.5 (a fraction of each joint's range)")
     p = load_params(args.params, base=args.preset)
@@ -79,7 +88,7 @@ def cmd_design(args):
                          periods=args.periods, n_harmonics=args.harmonics, iterations=args.iterations,
                          margin=args.margin, max_speed=tuple(args.max_speed),
                          voltage=not (args.no_voltage or args.continuous), seed=args.seed,
-                         repeats=args.repeats, target=args.target,
+                         repeats=args.repeats, target=args.target, criterion=args.criterion,
                          record=RecordOptions(motor_counts_per_rev=args.motor_counts),
                          highpass_hz=args.highpass)
     res = design(p, opts, progress=not (args.no_progress or getattr(args, "json", False)))
