@@ -20,6 +20,10 @@ and the two together (the sum of their Fisher matrices: what one identification 
 recordings would be bounded by). ``--seeds N``: N more recordings of the second experiment
 (noise seeds 600 + i), each identified from the truth: their spread against its bound, the
 design's simulated repeats and ``identify``'s own σ (``experiment_design.crb_check``).
+
+    python benchmarks/sequential_design.py --report R.json [R.json ...]
+
+prints the runs' results as a markdown table.
 """
 
 from __future__ import annotations
@@ -59,7 +63,41 @@ def bound_row(names, F) -> dict:
             "rel_std_pct": dict(zip(names, b.tolist()))}
 
 
+def report(paths) -> str:
+    """One row per run: each identification's groups within 2 %, the worst error among them
+    (in % and in σ) and its time, the groups the second leaves short, and the bound's count at
+    the truth for the first, the second and both."""
+    rows = ["| truth | second designed for | first: groups within 2 %, identify | second: groups within 2 % "
+            "(at the estimate, by the design), identify | worst reported error in the second | short of 2 % "
+            "in the second [%] | by the bound at the truth: first, second, both |",
+            "|---:|---|---|---|---|---|---|"]
+    for path in paths:
+        r = json.loads(Path(path).read_text())
+        f, s = r["first"], r["second"]
+        at_est = s.get("designed_n_within_2pct_at_estimate")
+        worst_pct = max((g for g in s["groups"].values() if g["rel_std_pct"] <= 100 * TARGET_REL_STD),
+                        key=lambda g: abs(g["error_pct"]))
+        worst_sig = max((g for g in s["groups"].values() if g["rel_std_pct"] <= 100 * TARGET_REL_STD),
+                        key=lambda g: abs(g["error_sigma"]))
+        name = {id(g): n for n, g in s["groups"].items()}
+        short = ", ".join(f"{n} {g['rel_std_pct']:.3g}" for n, g in s["groups"].items()
+                          if g["rel_std_pct"] > 100 * TARGET_REL_STD)
+        b = r["bound_at_truth"]
+        rows.append(f"| {r['truth_seed']} | {r.get('criterion') and 'the most groups' or r['target']} | "
+                    f"{f['n_within_2pct']}, {f['identify_wall_s']:.0f} s | {s['n_within_2pct']}"
+                    + ("" if at_est is None else f" ({at_est})") + f", {s['identify_wall_s']:.0f} s | "
+                    f"{name[id(worst_pct)]} {worst_pct['error_pct']:+.3g} %, {name[id(worst_sig)]} "
+                    f"{worst_sig['error_sigma']:+.2f}σ | {short} | {b['first']['n_within_2pct']}, "
+                    f"{b['second']['n_within_2pct']}, {b['both']['n_within_2pct']} |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "--report":
+        print(report(argv[1:]))
+        return 0
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--truth", type=int, default=4)
     ap.add_argument("--target", default="cmh+c1h")
@@ -75,7 +113,7 @@ def main(argv=None) -> int:
     p_true = E.new_truth(shipped, 100 + k)
     start = E.start_from(p_true, 300 + k)
     tmp = Path(tempfile.mkdtemp(prefix="robotau-sequential-"))
-    res = {"command": "python benchmarks/sequential_design.py " + " ".join(argv or sys.argv[1:]),
+    res = {"command": "python benchmarks/sequential_design.py " + " ".join(argv),
            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
            "truth_seed": 100 + k}
     second = {"criterion": a.criterion} if a.criterion else {"target": a.target}

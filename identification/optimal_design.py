@@ -40,10 +40,11 @@ target, softly, with the same D-criterion as the tie-break:
 (σ the logistic function, w = :data:`COUNT_WIDTH`: a group's term goes from 0 to 1 as its
 bound sᵢ crosses s, within about ±2w in log). Its gradient is the largest for the groups whose
 bound lies near the target, and nearly nothing for the groups far inside it or far short of
-it; the D term keeps those from being given up for nothing. Designed at an identification's
-result, it is the experiment that brings the most groups within 2 % at that arm: the regularised
-D-design spreads its information over every direction, which is what a first experiment, at
-an arm known only roughly, needs.
+it; the D term keeps those from being given up for nothing. Its iterates are ranked by the
+groups within the target first. It trades a group far from the target for one near it, where
+the regularised D-design spreads its information over every direction, which is what a first
+experiment, at an arm known only roughly, needs; the count is for an experiment designed at an
+identification's result, for the groups it left just short.
 
 With ``target`` (a group's name) the design is instead the best one for that group alone, the
 other 23 unknown too (Dₛ-optimal for one parameter):
@@ -115,9 +116,10 @@ STEP_CHECK_REACH = 3.0
 STEP_CHECK_RTOL = 0.05
 STEP_CHECK_DOUBLINGS = 3
 CRITERIA = ("D", "count")
-# The soft count's width in log bound: a group counts half at the target, nearly fully 20 %
-# inside it; narrow enough that the groups far short of it (the intermediate shafts' damping,
-# 3-20x the target) pull nothing away from the groups near it.
+# The soft count's width in log bound: a group counts 0.5 at the target, 0.88 at 2/3 of it,
+# 0.12 at 1.5x; the groups far short of it (the intermediate shafts' damping, 3-20x the target)
+# pull next to nothing away from the groups near it, and a group that slips a little past it
+# is still pulled back (a narrower step leaves it there).
 COUNT_WIDTH = 0.2
 
 

@@ -112,6 +112,8 @@ def cmd_design(args):
     lines = [f"wrote {csv} and {side}: {args.duration:g} s at {args.rate:g} Hz, {res['wall_s']:.0f} s; "
              f"groups predicted within 2 %: {before} before, {after} after"
              + ("" if rep is None else f" ({obj['identifiable_repeats']} by {args.repeats} simulated repeats)")]
+    if args.criterion == "count":
+        lines.append(f"  designed for the most groups within 2 % at {args.params}")
     if args.target is not None:
         t = res["names"].index(args.target)
         lines.append(f"  designed for {args.target} alone: its Cramer-Rao std {100 * res['before'][t]:.3g} % -> "
