@@ -135,8 +135,10 @@ def _criterion(target: str | None, criterion: str = "D") -> str:
     from .optimal_design import COUNT_WIDTH
 
     return (f"the most groups within {100 * TARGET_REL_STD:g} % relative std: maximise "
-            f"sum_i logistic((log s - log s_i)/{COUNT_WIDTH:g}) + the mean of the {d[0].lower() + d[1:]}, "
-            "s_i^2 = [(F + I)^-1]_ii")
+            f"sum_i logistic((log s - log s_i)/{COUNT_WIDTH:g}) + mean_i log(lambda_i(F) + 1/s^2), "
+            "s_i^2 = [(F + I)^-1]_ii, F the Fisher information of the noise-scaled outputs in the "
+            "log groups (a soft count of the groups within s, the regularised D-criterion as the "
+            "tie-break; of the feasible iterates, the one with the most groups within s)")
 
 
 def _pct(x) -> float | None:

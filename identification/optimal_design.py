@@ -41,10 +41,10 @@ target, softly, with the same D-criterion as the tie-break:
 bound sᵢ crosses s, within about ±2w in log). Its gradient is the largest for the groups whose
 bound lies near the target, and nearly nothing for the groups far inside it or far short of
 it; the D term keeps those from being given up for nothing. Its iterates are ranked by the
-groups within the target first. It trades a group far from the target for one near it, where
-the regularised D-design spreads its information over every direction, which is what a first
-experiment, at an arm known only roughly, needs; the count is for an experiment designed at an
-identification's result, for the groups it left just short.
+groups within the target first. Where the regularised D-design spreads its information over
+every direction (what a first experiment, at an arm known only roughly, needs), the count
+trades the groups far from the target for those near it: it is for an experiment designed at
+an identification's result, for the groups that result left just short.
 
 With ``target`` (a group's name) the design is instead the best one for that group alone, the
 other 23 unknown too (Dₛ-optimal for one parameter):
