@@ -75,9 +75,6 @@ def cmd_design(args):
 
     if Path(args.out).suffix.lower() != ".csv":
         raise CLIError(f"--out {args.out}: expected a .csv path (the sidecar gets the same stem, .json)")
-    if args.target is not None and args.criterion != "D":
-        raise CLIError(f"--target {args.target} and --criterion {args.criterion}: the design for one "
-                       "group has its own criterion; give one of the two")
     if args.margin >= 0.5:
         raise CLIError(f"--margin {args.margin:g}: must be below 0.5 (a fraction of each joint's range)")
     p = load_params(args.params, base=args.preset)
