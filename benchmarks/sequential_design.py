@@ -75,19 +75,17 @@ def report(paths) -> str:
         r = json.loads(Path(path).read_text())
         f, s = r["first"], r["second"]
         at_est = s.get("designed_n_within_2pct_at_estimate")
-        worst_pct = max((g for g in s["groups"].values() if g["rel_std_pct"] <= 100 * TARGET_REL_STD),
-                        key=lambda g: abs(g["error_pct"]))
-        worst_sig = max((g for g in s["groups"].values() if g["rel_std_pct"] <= 100 * TARGET_REL_STD),
-                        key=lambda g: abs(g["error_sigma"]))
-        name = {id(g): n for n, g in s["groups"].items()}
+        reported = [(n, g) for n, g in s["groups"].items() if g["rel_std_pct"] <= 100 * TARGET_REL_STD]
+        n_pct, g_pct = max(reported, key=lambda ng: abs(ng[1]["error_pct"]))
+        n_sig, g_sig = max(reported, key=lambda ng: abs(ng[1]["error_sigma"]))
         short = ", ".join(f"{n} {g['rel_std_pct']:.3g}" for n, g in s["groups"].items()
                           if g["rel_std_pct"] > 100 * TARGET_REL_STD)
         b = r["bound_at_truth"]
         rows.append(f"| {r['truth_seed']} | {r.get('criterion') and 'the most groups' or r['target']} | "
                     f"{f['n_within_2pct']}, {f['identify_wall_s']:.0f} s | {s['n_within_2pct']}"
                     + ("" if at_est is None else f" ({at_est})") + f", {s['identify_wall_s']:.0f} s | "
-                    f"{name[id(worst_pct)]} {worst_pct['error_pct']:+.3g} %, {name[id(worst_sig)]} "
-                    f"{worst_sig['error_sigma']:+.2f}σ | {short} | {b['first']['n_within_2pct']}, "
+                    f"{n_pct} {g_pct['error_pct']:+.3g} %, {n_sig} {g_sig['error_sigma']:+.2f}σ | {short} | "
+                    f"{b['first']['n_within_2pct']}, "
                     f"{b['second']['n_within_2pct']}, {b['both']['n_within_2pct']} |")
     return "\n".join(rows)
 

@@ -208,7 +208,6 @@ class _Design:
         if opts.target is not None and opts.criterion != "D":
             raise ValueError(f"design: --target {opts.target} and --criterion {opts.criterion}: the "
                              "design for one group has its own criterion; give one of the two")
-        self.criterion = opts.criterion
         self.lo = np.array([p.theta_min, p.r_min, p.z_min])
         self.hi = np.array([p.theta_max, p.r_max, p.z_max])
         self.freqs = jnp.asarray(Multisine.lines(self.period, opts.sample_rate))
@@ -332,7 +331,7 @@ class _Design:
     def objective(self, a, b, v=None):
         F, y = self.fisher(a, b, v)
         F = F * self.opts.periods
-        info = information(F, self.target, self.criterion)
+        info = information(F, self.target, self.opts.criterion)
         return -info + self.penalty(a, b, y), (info, y, F)
 
     def feasibility(self, a, b, y) -> dict:
@@ -420,7 +419,7 @@ def _adam(d: _Design, x: dict, scale, opts: DesignOptions, bar, hist: list,
         within = int(np.sum(crb(np.asarray(F)) <= TARGET_REL_STD))
         hist.append({"iteration": it, "objective": val, "information": info,
                      "within_target": within, "feasible": ok, "elapsed_s": time.perf_counter() - t0})
-        rank = (within, info) if opts.criterion == "count" and opts.target is None else (info,)
+        rank = (within, info) if opts.criterion == "count" else (info,)
         if ok and (best is None or rank > best[0]):
             best = (rank, x)
         if not all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(g)):

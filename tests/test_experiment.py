@@ -405,8 +405,8 @@ def test_the_design_criterion_and_the_criterion_for_one_group():
 
     from identification.optimal_design import _Design
 
-    stub = SimpleNamespace(fisher=lambda a, b, v: (jnp.asarray(F), None), opts=SimpleNamespace(periods=3),
-                           target=t, criterion="D", penalty=lambda a, b, y: 0.0)
+    stub = SimpleNamespace(fisher=lambda a, b, v: (jnp.asarray(F), None),
+                           opts=SimpleNamespace(periods=3, criterion="D"), target=t, penalty=lambda a, b, y: 0.0)
     val, (info, _, F3) = _Design.objective(stub, None, None)
     assert np.asarray(F3) == pytest.approx(3 * F, rel=1e-12)
     assert float(info) == pytest.approx(float(information(jnp.asarray(3 * F), t)), rel=1e-12)
