@@ -58,7 +58,9 @@ def _check_files(args) -> None:
     from identification.io import check_outputs
 
     def given(names):
-        return [getattr(args, n) for n in names if getattr(args, n, None) not in (None, "")]
+        vals = [getattr(args, n, None) for n in names]
+        # an option given several times (identify's recordings) is each of its values
+        return [x for v in vals for x in (v if isinstance(v, list) else [v]) if x not in (None, "")]
 
     inputs = given(INPUT_OPTIONS)
     # a recording's sidecar (same stem, .json) is an input too

@@ -214,14 +214,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
                                                  spread, optimizer)
     Z0 = start_points(prob.P, n_starts, spread, seed)
     coarse = None if prob.adaptive else substeps(prob.model, p0, loop_setup(rec, p0))
-    at = {} if prob.adaptive else {prob.n_sub: prob}    # the fixed-step problems, by steps
-
-    def steps(n):
-        """The recording's problem with ``n`` fixed RK4 steps per sample (one per ``n``, so
-        that its compiled functions are reused)."""
-        if n not in at:
-            at[n] = Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=n)
-        return at[n]
+    steps = _Steps(rec, p0, groups, model=model, highpass_hz=highpass_hz, have=prob)
 
     # Replayed on the recorded encoders the model's arm is not held by the feedback: the
     # integration's error accumulates over the recording (replay.H_LAMBDA_RECORDED_ENCODERS),
@@ -230,29 +223,11 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     # whole recording, at the window's combination or the start), and again at the estimate.
     stepped = (not prob.adaptive and prob.measured_feedback and optimizer == "lm"
                and (window_s is not None or n_starts == 1))
-    checks: list = []
-
-    def check(n: int, z, where: str) -> bool:
-        err = _doubling_error(steps(n), steps(2 * n), z)
-        checks.append({"substeps": n, "at": where, "doubling_error": err})
-        if err > STEP_CHECK_COST:
-            log(f"integration: {n} RK4 steps per sample differ from {2 * n} by {err:.3g} "
-                f"(½Σ(Δr)², noise units) at the {where}")
-        return err <= STEP_CHECK_COST
-
-    def fine_steps(z, where: str) -> int:
-        p_z = prob.params(z)
-        n = substeps(prob.model, p_z, loop_setup(rec, p_z, measured_feedback=True))
-        for _ in range(STEP_CHECK_ROUNDS):
-            if check(n, z, where):
-                break
-            n = finer_steps(n, checks[-1]["doubling_error"])
-        return n
-
+    checks = steps.checks
     fine: dict = {}
 
     def refine_at(r, z):
-        fine["n"] = fine_steps(z, "window's combination")
+        fine["n"] = steps.fine(z, "window's combination")
         return Problem(r, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=fine["n"])
 
     window, early = None, []
@@ -276,14 +251,14 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
             log(f"warning: {early[-1]}")
         Z0 = z[None]
         if stepped:
-            prob = steps(fine["n"] if "n" in fine else fine_steps(z, "window's estimate"))
+            prob = steps(fine["n"] if "n" in fine else steps.fine(z, "window's estimate"))
         elif coarse is not None:
             # the steps the arm needs are the estimate's, not the guess's (×3 off, its fastest
             # mode up to 3× off too)
             p_w = prob.params(z)
             prob = steps(substeps(prob.model, p_w, loop_setup(rec, p_w, measured_feedback=prob.measured_feedback)))
     elif stepped:
-        prob = steps(fine_steps(Z0[0], "start"))
+        prob = steps(steps.fine(Z0[0], "start"))
     fp = prob.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist(), window_s))
     run = solve.run(prob, Z0, optimizer=optimizer, max_iter=max_iter, lr=lr,
                checkpoint=ck, resume=resume, progress=progress, callback=callback, fingerprint=fp,
@@ -291,12 +266,12 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     if stepped:
         # the fit is only as good as its integration at the estimate
         for _ in range(STEP_CHECK_ROUNDS):
-            if check(prob.n_sub, run["Z"][0], "estimate"):
+            if steps.check(prob.n_sub, run["Z"][0], "estimate"):
                 break
             prob = steps(finer_steps(prob.n_sub, checks[-1]["doubling_error"]))
             run = _polish(prob, run, max_iter=max_iter, progress=progress, callback=callback)
         else:
-            check(prob.n_sub, run["Z"][0], "estimate")
+            steps.check(prob.n_sub, run["Z"][0], "estimate")
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start, repeats=repeats, seed=seed)
     result["warnings"] = early + result["warnings"]
     result["integration"] = {"method": "adaptive" if prob.adaptive else "rk4 fixed steps",
@@ -358,6 +333,43 @@ STEP_CHECK_COST = 0.5
 STEP_CHECK_ROUNDS = 2
 
 
+class _Steps:
+    """One recording's fixed-step problems by RK4 steps per sample (each built once, so that its
+    compiled functions are reused), and the step-doubling checks made with them (``checks``)."""
+
+    def __init__(self, rec: Recording, p0: Params, groups, *, model: str, highpass_hz,
+                 have: Problem | None = None):
+        self.rec, self.p0, self.groups, self.model, self.highpass_hz = rec, p0, groups, model, highpass_hz
+        self.at = {} if have is None or have.adaptive else {have.n_sub: have}
+        self.checks: list[dict] = []
+
+    def __call__(self, n: int) -> Problem:
+        if n not in self.at:
+            self.at[n] = Problem(self.rec, self.p0, self.groups, model=self.model,
+                                 highpass_hz=self.highpass_hz, n_sub=n)
+        return self.at[n]
+
+    def check(self, n: int, z, where: str) -> bool:
+        """Whether ``n`` steps are within :data:`STEP_CHECK_COST` of ``2n`` at ``z`` (recorded)."""
+        err = _doubling_error(self(n), self(2 * n), z)
+        self.checks.append({"substeps": n, "at": where, "doubling_error": err})
+        if err > STEP_CHECK_COST:
+            log(f"integration: {n} RK4 steps per sample differ from {2 * n} by {err:.3g} "
+                f"(½Σ(Δr)², noise units) at the {where}")
+        return err <= STEP_CHECK_COST
+
+    def fine(self, z, where: str) -> int:
+        """The steps the check accepts at ``z``, from the replay's rule at ``z`` (at most
+        :data:`STEP_CHECK_ROUNDS` refinements)."""
+        p_z = scale_groups(self.p0, [tuple(g) for g in self.groups], z)
+        n = substeps(get_model(self.model), p_z, loop_setup(self.rec, p_z, measured_feedback=True))
+        for _ in range(STEP_CHECK_ROUNDS):
+            if self.check(n, z, where):
+                break
+            n = finer_steps(n, self.checks[-1]["doubling_error"])
+        return n
+
+
 def finer_steps(n: int, err: float) -> int:
     r"""The RK4 steps per sample after ``n`` steps measured ``err`` = ½Σ(Δr)² against ``2n``:
     the fewest predicted to bring it within half of :data:`STEP_CHECK_COST`, at least ``n + 1``
@@ -411,6 +423,55 @@ def best_fit(prob: Problem, run: dict, k: int):
     return sim, r, J
 
 
+def _with_repeats(z, st: dict, rep: dict, t0: float) -> tuple[np.ndarray, dict, dict]:
+    """The estimate corrected by the simulated repeats ``rep`` (:func:`~identification.repeats.corrected`),
+    its statistics with the repeats' σ, and the result's ``uncertainty``."""
+    gn_std = st["std"]
+    z_c, std = corrected(z, st, rep)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        shift = np.abs(z_c - z) / gn_std
+        wider = std / gn_std
+    fin = np.isfinite(gn_std) & (gn_std <= BIAS_DIRECTIONS_STD)
+    uncertainty = {"method": "simulated repeats", "repeats": rep["n"],
+                   "wall_s": time.perf_counter() - t0,
+                   "max_bias_in_gauss_newton_sigma": _f(np.max(shift[fin], initial=0.0)),
+                   "max_std_over_gauss_newton": _f(np.max(wider[fin], initial=0.0))}
+    log(f"simulated repeats: {rep['n']} runs of the experiment at the estimate in "
+        f"{uncertainty['wall_s']:.0f} s; bias removed (up to {uncertainty['max_bias_in_gauss_newton_sigma']:.2g} "
+        f"Gauss–Newton σ), σ up to {uncertainty['max_std_over_gauss_newton']:.2g}× the Gauss–Newton σ")
+    return z_c, {**st, "std": std}, uncertainty
+
+
+def _estimates(prob, z, z_fit, st: dict, gn_std, *, repeated: bool) -> tuple[dict, dict, list, list]:
+    """A result's ``parameters`` (every member of every group, its share of the group fixed at
+    the initial split, and the preset-differing fixed ones) and ``groups`` at the log values
+    ``z`` with the relative σ ``st["std"]``; with ``repeated``, each group's minimum ``z_fit``
+    and Gauss–Newton σ beside them; and the identifiable groups and the unidentifiable
+    directions (:func:`identification.statistics.identifiability`)."""
+    ident, unid = identifiability(prob.names, prob.groups, st, p0=prob.p0)
+    vals = prob.values(z)
+    fitted = prob.values(z_fit)
+    params: dict = {}
+    groups: dict = {}
+    for k, (g, name) in enumerate(zip(prob.groups, prob.names)):
+        rel = float(st["std"][k])
+        groups[name] = {"value": float(vals[k]), "std": _f(vals[k] * rel), "initial": float(prob.g0[k]),
+                        "rel_std_pct": _f(100 * rel), "members": list(g)}
+        if repeated:
+            groups[name].update(fitted=float(fitted[k]), gauss_newton_rel_std_pct=_f(100 * float(gn_std[k])))
+        for n in g:
+            v0 = float(getattr(prob.p0, n))
+            share = v0 / prob.g0[k]
+            params[n] = {"value": float(vals[k] * share), "std": _f(vals[k] * share * rel),
+                         "initial": v0, "group": name, "share": float(share)}
+    default = preset("thesis_tables")
+    fixed = {n: float(getattr(prob.p0, n)) for n in PARAM_NAMES
+             if n not in params and float(getattr(prob.p0, n)) != float(getattr(default, n))}
+    for n, v in fixed.items():
+        params[n] = {"value": v, "std": None, "initial": v, "fixed": True}
+    return params, groups, ident, unid
+
+
 def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start: float,
            repeats: int = 0, seed: int = 0) -> dict:
     final = np.asarray(run["loss"], float)
@@ -424,41 +485,9 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
     uncertainty = {"method": "gauss-newton"}
     if repeats and prob.measured_feedback and ok:
         t0 = time.perf_counter()
-        rep = simulated_repeats(prob, z, J, n=repeats, seed=seed)
-        z, std = corrected(z, st, rep)
-        st = {**st, "std": std}
-        with np.errstate(invalid="ignore", divide="ignore"):
-            shift = np.abs(z - z_fit) / gn_std
-            wider = std / gn_std
-        fin = np.isfinite(gn_std) & (gn_std <= BIAS_DIRECTIONS_STD)
-        uncertainty = {"method": "simulated repeats", "repeats": repeats,
-                       "wall_s": time.perf_counter() - t0,
-                       "max_bias_in_gauss_newton_sigma": _f(np.max(shift[fin], initial=0.0)),
-                       "max_std_over_gauss_newton": _f(np.max(wider[fin], initial=0.0))}
-        log(f"simulated repeats: {repeats} runs of the experiment at the estimate in "
-            f"{uncertainty['wall_s']:.0f} s; bias removed (up to {uncertainty['max_bias_in_gauss_newton_sigma']:.2g} "
-            f"Gauss–Newton σ), σ up to {uncertainty['max_std_over_gauss_newton']:.2g}× the Gauss–Newton σ")
-    ident, unid = identifiability(prob.names, prob.groups, st, p0=prob.p0)
-    vals = prob.values(z)
-    fitted = prob.values(z_fit)
-    params: dict = {}
-    groups: dict = {}
-    for k, (g, name) in enumerate(zip(prob.groups, prob.names)):
-        rel = float(st["std"][k])
-        groups[name] = {"value": float(vals[k]), "std": _f(vals[k] * rel), "initial": float(prob.g0[k]),
-                        "rel_std_pct": _f(100 * rel), "members": list(g)}
-        if uncertainty["method"] != "gauss-newton":
-            groups[name].update(fitted=float(fitted[k]), gauss_newton_rel_std_pct=_f(100 * float(gn_std[k])))
-        for n in g:
-            v0 = float(getattr(prob.p0, n))
-            share = v0 / prob.g0[k]
-            params[n] = {"value": float(vals[k] * share), "std": _f(vals[k] * share * rel),
-                         "initial": v0, "group": name, "share": float(share)}
-    default = preset("thesis_tables")
-    fixed = {n: float(getattr(prob.p0, n)) for n in PARAM_NAMES
-             if n not in params and float(getattr(prob.p0, n)) != float(getattr(default, n))}
-    for n, v in fixed.items():
-        params[n] = {"value": v, "std": None, "initial": v, "fixed": True}
+        z, st, uncertainty = _with_repeats(z, st, simulated_repeats(prob, z, J, n=repeats, seed=seed), t0)
+    params, groups, ident, unid = _estimates(prob, z, z_fit, st, gn_std,
+                                             repeated=uncertainty["method"] != "gauss-newton")
     done_at = run["done_at"]
     per_signal = np.sqrt(np.mean(np.asarray(r).reshape(-1, len(prob.signals)) ** 2, axis=0))
     per_drive = drive_levels(prob.groups, list(prob.signals), np.asarray(r))

@@ -52,6 +52,27 @@ def simulated_repeats(prob, z: np.ndarray, J: np.ndarray, *, n: int = N_REPEATS,
     ``n`` simulated repeats of its experiment: ``{"bias": (P,), "cov": (P, P), "n": n}``, in the
     units of ``z`` (log group values), for the noise the sidecar states (scale ``cov`` by σ̂²
     where the residuals say more)."""
+    return linearised_errors([repeat_residuals(prob, z, n=n, seed=seed)], J)
+
+
+def linearised_errors(residuals: list[np.ndarray], J: np.ndarray) -> dict:
+    """The linearised estimate errors δ_s = −J⁺ r_s of repeats whose residuals are ``residuals``
+    (one ``(n, m_k)`` array per recording, the recordings' residuals stacked in the order of
+    J's rows, independent from one recording to the next): their mean and covariance,
+    ``{"bias", "cov", "n"}``."""
+    pinv = np.linalg.pinv(J, rcond=1e-13)
+    d, row = 0.0, 0
+    for R in residuals:
+        d = d - R @ pinv[:, row:row + R.shape[1]].T
+        row += R.shape[1]
+    if row != J.shape[0]:
+        raise ValueError(f"linearised_errors: {row} residuals for a Jacobian of {J.shape[0]} rows")
+    return {"bias": d.mean(axis=0), "cov": np.cov(d, rowvar=False), "n": int(d.shape[0])}
+
+
+def repeat_residuals(prob, z: np.ndarray, *, n: int = N_REPEATS, seed: int = 0) -> np.ndarray:
+    """The noise-scaled residuals ``(n, m)`` of ``prob``'s model at ``z`` against ``n`` simulated
+    repeats of its experiment at ``z`` (each replayed on its own quantized encoders)."""
     if not prob.measured_feedback:
         raise ValueError("simulated_repeats: only a replay on the recorded encoders (a sampled-data "
                          "controller that runs once per sample) has its quantization inside the loop")
@@ -78,7 +99,6 @@ def simulated_repeats(prob, z: np.ndarray, J: np.ndarray, *, n: int = N_REPEATS,
         y_r, ok_r = closed_loop_fixed(prob.model, p, replay, n_sub=prob.n_sub)
         return prob.weighted(y_r, meas[:, prob.idx]), ok & ok_r
 
-    pinv = np.linalg.pinv(J, rcond=1e-13)
     m = -(-n // BATCH) * BATCH
     offsets = jnp.asarray(np.random.default_rng([seed, 11]).uniform(size=(m, 6)))
     keys = jax.random.split(jax.random.PRNGKey(seed), m)
@@ -86,8 +106,7 @@ def simulated_repeats(prob, z: np.ndarray, J: np.ndarray, *, n: int = N_REPEATS,
                   range(0, m, BATCH))
     if not all(bool(np.all(ok)) for _, ok in out):
         raise RuntimeError("simulated repeats: the closed loop fails at the estimate")
-    d = np.concatenate([-(np.asarray(r) @ pinv.T) for r, _ in out])[:n]
-    return {"bias": d.mean(axis=0), "cov": np.cov(d, rowvar=False), "n": n}
+    return np.concatenate([np.asarray(r) for r, _ in out])[:n]
 
 
 def corrected(z: np.ndarray, stats: dict, rep: dict) -> tuple[np.ndarray, np.ndarray]:

@@ -47,7 +47,10 @@ def register(subparsers, parent):
                     "(the recorded controller in the loop, references from the CSV). Parameters in "
                     "log space; Levenberg-Marquardt (default) or optax Adam; vmapped "
                     "multi-start; checkpoint every iteration (--resume).")
-    p.add_argument("recording", help="REC.csv with its sidecar REC.json")
+    p.add_argument("recording", nargs="+",
+                   help="REC.csv with its sidecar REC.json; several: recordings of the same arm "
+                        "identified together (the first alone first, with the starts below, then "
+                        "all of them from its estimate)")
     p.add_argument("--estimate", default="unknown",
                    help="'unknown' (the 24 base parameters of the thesis's unknowns) or names, comma "
                         "separated; A+B estimates a sum")
@@ -149,7 +152,9 @@ def cmd_identify(args):
     cap = {} if args.max_iter is None else {"max_iter": args.max_iter}
     if args.repeats is not None:
         cap["repeats"] = args.repeats
-    res = identify(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
+    if len(args.recording) > 1:
+        return _identify_joint(args, cap)
+    res = identify(args.recording[0], estimate=args.estimate, init=args.init, preset_name=args.preset,
                    model=args.model, out=args.out, plot=args.plot, resume=args.resume,
                    n_starts=args.starts, spread=args.spread, seed=args.seed, optimizer=args.optimizer,
                    lr=args.lr, highpass_hz=args.highpass,
@@ -163,10 +168,7 @@ def cmd_identify(args):
         lines.append(f"std from {u['repeats']} simulated repeats of the experiment (up to "
                      f"{u['max_std_over_gauss_newton']:.2g}x the Gauss-Newton std); quantization bias "
                      f"removed (up to {u['max_bias_in_gauss_newton_sigma']:.2g} Gauss-Newton std)")
-    for name, g in res["groups"].items():
-        mark = "identifiable" if name in res["identifiable"] else "not identifiable"
-        std = f"{g['rel_std_pct']:.3g} %" if g["rel_std_pct"] is not None else "inf"
-        lines.append(f"  {name:12s} {g['value']:.6g} (initial {g['initial']:.4g}, std {std}) {mark}")
+    lines += _groups_lines(res)
     lines.append("fit, relative error %: " + ", ".join(f"{k} {v:.3g}" for k, v in res["fit"]["rel_err_pct"].items()))
     lines.append("starts, final cost: " + ", ".join(
         f"{s['start']}: " + ("failed" if s["final_cost"] is None else f"{s['final_cost']:.6g}")
@@ -185,6 +187,49 @@ def cmd_identify(args):
                                    "uncertainty", "multistart")}
     summary["starts"] = [{k: s[k] for k in ("start", "final_cost", "converged", "iterations")} for s in res["starts"]]
     summary.update(out=args.out, fit=res["fit"], unidentifiable=[u["names"] for u in res["unidentifiable"]])
+    emit(args, summary, "\n".join(lines))
+    return 0
+
+
+def _groups_lines(res) -> list[str]:
+    lines = []
+    for name, g in res["groups"].items():
+        mark = "identifiable" if name in res["identifiable"] else "not identifiable"
+        std = f"{g['rel_std_pct']:.3g} %" if g["rel_std_pct"] is not None else "inf"
+        lines.append(f"  {name:12s} {g['value']:.6g} (initial {g['initial']:.4g}, std {std}) {mark}")
+    return lines
+
+
+def _identify_joint(args, cap):
+    from identification.joint import identify_joint
+
+    if args.optimizer != "lm":
+        raise CLIError("--optimizer optax: several recordings are fitted together by "
+                       "Levenberg-Marquardt only")
+    res = identify_joint(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
+                         model=args.model, out=args.out, plot=args.plot, resume=args.resume,
+                         n_starts=args.starts, spread=args.spread, seed=args.seed,
+                         highpass_hz=args.highpass,
+                         window_s="auto" if args.window is None else (args.window or None), **cap,
+                         progress=not (args.no_progress or getattr(args, "json", False)))
+    f = res["first_recording"]
+    lines = [f"wrote {args.out}: {len(res['recordings'])} recordings identified together, "
+             f"converged={res['converged']} after {res['iterations']} iterations from the first's "
+             f"estimate ({f['iterations']} iterations alone), {res['wall_time_s']:.0f} s; cost "
+             f"{res['fit']['cost']:.1f}, sigma_hat {res['fit']['sigma_hat']:.3f}"]
+    if res["uncertainty"]["method"] == "simulated repeats":
+        lines.append(f"std from {res['uncertainty']['repeats']} simulated repeats of every experiment")
+    lines += _groups_lines(res)
+    for r in res["recordings"]:
+        lines.append(f"{r['recording']}: sigma_hat {r['fit']['sigma_hat']:.3f}, {r['integration']['substeps_per_sample']} "
+                     "RK4 steps per sample; relative error %: "
+                     + ", ".join(f"{k} {v:.3g}" for k, v in r["fit"]["rel_err_pct"].items()))
+    lines.append(f"{f['recording']} alone: {len(f['identifiable'])} groups identifiable")
+    lines += [f"warning: {w}" for w in res["warnings"]]
+    summary = {k: res[k] for k in ("converged", "iterations", "wall_time_s", "identifiable", "warnings",
+                                   "uncertainty")}
+    summary.update(out=args.out, fit=res["fit"], unidentifiable=[u["names"] for u in res["unidentifiable"]],
+                   recordings=[{k: r[k] for k in ("recording", "fit")} for r in res["recordings"]])
     emit(args, summary, "\n".join(lines))
     return 0
 

@@ -1,0 +1,253 @@
+r"""Identification from several recordings of the same arm at once (``robotau identify A.csv B.csv``).
+
+Two experiments on one arm determine more than either: a second experiment designed at the first
+one's estimate (``robotau design --params R.json``) puts its excitation where the first left
+groups short, and the two recordings together bound every group by the sum of their Fisher
+matrices. Their residuals, each recording's own signals over its own noise,
+
+    r(z) = [r₁(z); r₂(z); …]        (each rₖ as :class:`~identification.identify.Problem` has it)
+
+are one output-error problem in the same log groups ``z``: the recordings are independent, so
+its Gauss–Newton information is the sum of theirs.
+
+The first recording is identified as by itself (``identify``: its starts, its window start,
+its integration check), which chooses the basin; the others have no starts of their own. All
+recordings are then fitted together from that estimate by Levenberg–Marquardt, each replayed
+with the RK4 steps its own step-doubling check accepts at that estimate (and checked again at
+the joint estimate). For sampled-data controllers that read the recorded encoders the σ is the
+spread of simulated repeats of every experiment, each recording's repeats independent of the
+others', linearised through the joint fit (:func:`identification.repeats.linearised_errors`),
+and the estimate is corrected for their bias, as for one recording.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from robotau_jax.models import get_model
+from robotau_jax.params import load_params, preset
+
+from . import solve
+from .identify import (STEP_CHECK_ROUNDS, Problem, _estimates, _polish, _Steps,
+                       _with_repeats, drive_levels, finer_steps, fit_warnings, identify)
+from .io import DataError, check_outputs, write_json
+from .parametrization import parse_estimate
+from .plots import plot_identification
+from .progress import log
+from .recording import load_recording
+from .replay import loop_setup, substeps
+from .repeats import N_REPEATS, linearised_errors, repeat_residuals
+from .statistics import covariance, relative_errors
+
+
+class Joint:
+    """Several recordings' weighted residuals in the same log groups, as one problem: the
+    concatenation of theirs (the interface :func:`identification.solve.run` fits)."""
+
+    def __init__(self, problems: Sequence[Problem]):
+        self.problems = tuple(problems)
+        first = self.problems[0]
+        for q in self.problems[1:]:
+            if q.names != first.names or not np.array_equal(q.g0, first.g0):
+                raise ValueError("Joint: every recording's problem must estimate the same groups "
+                                 "from the same initial values")
+        self.p0, self.groups, self.names, self.g0, self.P = first.p0, first.groups, first.names, first.g0, first.P
+        self.m = sum(q.m for q in self.problems)
+        self.measured_feedback = all(q.measured_feedback for q in self.problems)
+        self._compiled: dict = {}
+        self._primal = jax.jit(lambda z: self.residual(z, forward=False))
+        self._jac = jax.jit(jax.jacfwd(lambda z: self.residual(z, forward=True)))
+
+    def residual(self, z, *, forward: bool = True, scale=1.0):
+        return jnp.concatenate([q.residual(z, forward=forward, scale=scale) for q in self.problems])
+
+    def primal_residual(self, z):
+        return self._primal(jnp.asarray(z))
+
+    def jacobian(self, z) -> np.ndarray:
+        return np.asarray(self._jac(jnp.asarray(z)))
+
+    def residual_and_jacobian(self, run: dict):
+        """The residuals and Jacobian at ``run``'s estimate: the solver's last evaluation where
+        it made one there, else fresh ones."""
+        if run.get("final") is not None:
+            return (np.asarray(run["final"]["r"][0] / run["scale"][0]),
+                    np.asarray(run["final"]["J"][0] / run["scale"][0]))
+        z = run["Z"][0]
+        return np.asarray(self.residual(jnp.asarray(z), forward=False)), self.jacobian(z)
+
+    def params(self, z):
+        return self.problems[0].params(z)
+
+    def values(self, z) -> np.ndarray:
+        return self.problems[0].values(z)
+
+    def split(self, r: np.ndarray) -> list[np.ndarray]:
+        """The joint residual vector (or the rows of its Jacobian) cut into the recordings'."""
+        return np.split(np.asarray(r), np.cumsum([q.m for q in self.problems])[:-1])
+
+    def fingerprint(self, extra=()) -> str:
+        h = hashlib.sha256()
+        for q in self.problems:
+            h.update(q.fingerprint(extra).encode())
+        return h.hexdigest()[:16]
+
+
+def _steps_at(steps: _Steps, prob: Problem, z, where: str) -> Problem:
+    """The recording's problem with the steps its integration needs at ``z``: checked by
+    doubling for a replay on the recorded encoders, else the closed loop's rule at ``z``."""
+    if prob.measured_feedback:
+        return steps(steps.fine(z, where))
+    p_z = prob.params(jnp.asarray(z))
+    return steps(substeps(prob.model, p_z, loop_setup(prob.rec, p_z, measured_feedback=False)))
+
+
+def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None, init=None,
+                   preset_name: str = "thesis_tables", model: str = "lagrange",
+                   out: str | os.PathLike | None = None, plot: str | os.PathLike | None = None,
+                   resume: bool = False, n_starts: int | None = None, spread: float | None = None,
+                   seed: int = 0, max_iter: int = solve.DEFAULT_MAX_ITER, highpass_hz: float | None = None,
+                   window_s: float | str | None = "auto", repeats: int = N_REPEATS,
+                   progress: bool = True) -> dict:
+    """Identify ``estimate`` from every recording in ``rec_paths`` together; write RESULT.json
+    atomically; return it. The first recording is identified alone first (:func:`identify`
+    with ``n_starts``, ``spread``, ``window_s``); its estimate starts the joint fit. ``plot``
+    F.png: one figure per recording, F-1.png, F-2.png, … in the order given."""
+    t_start = time.perf_counter()
+    paths = [Path(p) for p in rec_paths]
+    if len(paths) < 2:
+        raise ValueError("identify_joint: give at least two recordings (one is identify's)")
+    recs = [load_recording(p) for p in paths]
+    for k, rec in enumerate(recs):
+        if any(Path(rec.path).resolve() == Path(o.path).resolve() for o in recs[:k]):
+            raise DataError(f"{rec.path}: given twice; a recording counts once")
+    figures = [] if plot is None else [Path(plot).with_name(f"{Path(plot).stem}-{k + 1}{Path(plot).suffix}")
+                                       for k in range(len(recs))]
+    ck = Path(str(out) + ".ckpt.npz") if out is not None else None
+    ck_first = Path(str(out) + ".first.ckpt.npz") if out is not None else None
+    inputs = [x for r in recs for x in (r.path, r.sidecar)] + (
+        [init] if isinstance(init, (str, os.PathLike)) else [])
+    check_outputs([out, ck, ck_first], inputs, figures=figures)
+    p0 = load_params(init, base=preset_name) if init is not None else preset(preset_name)
+    groups = parse_estimate(estimate)
+
+    log(f"joint identification of {len(recs)} recordings: {paths[0].name} first, alone")
+    first = identify(paths[0], estimate=estimate, init=p0, preset_name=preset_name, model=model,
+                     resume=resume, n_starts=n_starts, spread=spread, seed=seed, max_iter=max_iter,
+                     highpass_hz=highpass_hz, window_s=window_s, repeats=0, progress=progress,
+                     checkpoint=ck_first)
+    probs, steps = [], []
+    for rec in recs:
+        steps.append(_Steps(rec, p0, groups, model=model, highpass_hz=highpass_hz))
+        probs.append(Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz,
+                             n_sub=substeps(get_model(model), p0, loop_setup(rec, p0))))
+    z0 = np.log(np.array([first["groups"][n]["value"] for n in probs[0].names]) / probs[0].g0)
+    probs = [_steps_at(s, q, z0, "first recording's estimate") for s, q in zip(steps, probs)]
+    joint = Joint(probs)
+    log(f"joint fit of {', '.join(p.name for p in paths)} from {paths[0].name}'s estimate "
+        f"({joint.m} residuals; RK4 steps per sample {', '.join(str(q.n_sub) for q in probs)})")
+    run = solve.run(joint, z0[None], optimizer="lm", max_iter=max_iter, lr=0.0, checkpoint=ck,
+                    resume=resume, progress=progress, callback=None,
+                    fingerprint=joint.fingerprint(extra=("joint", z0.tolist())))
+    # each recording's integration checked again at the joint estimate
+    for _ in range(STEP_CHECK_ROUNDS):
+        z = run["Z"][0]
+        finer = [q.measured_feedback and not s.check(q.n_sub, z, "joint estimate")
+                 for s, q in zip(steps, probs)]
+        if not any(finer):
+            break
+        probs = [s(finer_steps(q.n_sub, s.checks[-1]["doubling_error"])) if f else q
+                 for s, q, f in zip(steps, probs, finer)]
+        joint = Joint(probs)
+        run = _polish(joint, run, max_iter=max_iter, progress=progress, callback=None)
+
+    result = _finish(joint, run, steps, repeats=repeats, seed=seed)
+    result["first_recording"] = {k: first[k] for k in (
+        "recording", "converged", "iterations", "identifiable", "starts", "window_start", "wall_time_s")}
+    result["first_recording"]["fit"] = first["fit"]
+    result["warnings"] = [f"{paths[0].name} alone: {w}" for w in first["warnings"]] + result["warnings"]
+    result["wall_time_s"] = float(time.perf_counter() - t_start)
+    if not result["fit"]["simulation_ok"]:
+        raise RuntimeError("the closed-loop simulation of a recording fails at the joint estimate; "
+                           "no result written")
+    for f, q, r in zip(figures, joint.problems, joint.split(joint.residual_and_jacobian(run)[0])):
+        sim = q.meas + r.reshape(q.meas.shape) * q.sigma
+        plot_identification(f, q.rec.t, q.signals, q.meas, sim, run, result, q.g0,
+                            title=f"joint identification: {Path(q.rec.path).name}")
+    if out is not None:
+        write_json(out, result)
+        for c in (ck, ck_first):
+            if c.exists():
+                c.unlink()
+    return result
+
+
+def _finish(joint: Joint, run: dict, steps: list[_Steps], *, repeats: int, seed: int) -> dict:
+    z = z_fit = run["Z"][0]
+    r, J = joint.residual_and_jacobian(run)
+    ok = bool(np.all(np.isfinite(r)))
+    st = covariance(J, r)
+    gn_std = st["std"]
+    uncertainty = {"method": "gauss-newton"}
+    if repeats and joint.measured_feedback and ok:
+        t0 = time.perf_counter()
+        # each recording's repeats with their own noise: independent experiments
+        rep = linearised_errors([repeat_residuals(q, z, n=repeats, seed=seed + k)
+                                 for k, q in enumerate(joint.problems)], J)
+        z, st, uncertainty = _with_repeats(z, st, rep, t0)
+    params, groups, ident, unid = _estimates(joint, z, z_fit, st, gn_std,
+                                             repeated=uncertainty["method"] != "gauss-newton")
+    recordings, warnings = [], []
+    for q, rq, s in zip(joint.problems, joint.split(r), steps):
+        sim = q.meas + rq.reshape(q.meas.shape) * q.sigma
+        per_signal = np.sqrt(np.mean(rq.reshape(-1, len(q.signals)) ** 2, axis=0))
+        per_drive = drive_levels(q.groups, list(q.signals), rq)
+        sigma_hat = math.sqrt(float(rq @ rq) / rq.size)
+        name = Path(q.rec.path).name
+        warnings += [f"{name}: {w}" for w in fit_warnings(sigma_hat, dict(zip(q.signals, per_signal)),
+                                                           [0.0], 0, per_drive)]
+        recordings.append({
+            "recording": str(q.rec.path), "recording_fingerprint": q.rec.fingerprint(),
+            "controller_reads": "recorded encoders" if q.measured_feedback else "model encoders",
+            "signals": list(q.signals), "n_residuals": q.m,
+            "fit": {"rel_err_pct": relative_errors(sim, q.meas, q.signals),
+                    "cost": float(0.5 * rq @ rq), "sigma_hat": sigma_hat,
+                    "sigma_hat_per_signal": {c: float(v) for c, v in zip(q.signals, per_signal)},
+                    "drives": {d: {"sigma_hat": float(a), "excess_sd": float(e)} for d, (a, e) in per_drive.items()}},
+            "integration": {"method": "rk4 fixed steps", "substeps_per_sample": q.n_sub,
+                            "step_doubling": s.checks}})
+    for w in warnings:
+        log(f"warning: {w}")
+    done_at = run["done_at"]
+    return {
+        "recordings": recordings,
+        "model": joint.problems[0].model_name, "optimizer": "lm", "highpass_hz": joint.problems[0].highpass_hz,
+        "n_residuals": joint.m,
+        "estimated": joint.names,
+        "parameters": params,
+        "groups": groups,
+        "uncertainty": uncertainty,
+        "correlation": {"names": joint.names, "matrix": np.round(st["corr"], 6).tolist()},
+        "identifiable": ident,
+        "unidentifiable": unid,
+        "singular_values": (st["s"] / st["s"][0] if st["s"][0] > 0 else st["s"]).tolist(),
+        "fit": {"cost": float(0.5 * r @ r), "sigma_hat": math.sqrt(st["sigma2"]), "simulation_ok": ok},
+        "warnings": warnings,
+        "converged": bool(done_at[0] >= 0),
+        "iterations": int(done_at[0]) if done_at[0] >= 0 else int(run["iterations"]),
+        "best_start": 0,
+        "resumed_from_iteration": int(run["resumed_at"]) if run["resumed"] else None,
+        "optimizer_wall_time_s": float(run["elapsed"]),
+    }
+
+
+__all__ = ["Joint", "identify_joint"]

@@ -1,0 +1,93 @@
+"""Identification from several recordings of the same arm at once."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from identification.identify import Problem
+from identification.joint import Joint
+from identification.recording import load_recording
+
+ROOT = Path(__file__).resolve().parents[1]
+TRUTH = ROOT / "data" / "robotau_synthetic_01_true_params.json"
+GROUPS = "KT2v,KT1h,Jmv+Jp1v"
+TRUE = {n: v["value"] for n, v in json.loads(TRUTH.read_text())["parameters"].items()}
+
+
+@pytest.fixture(scope="module")
+def two_recordings(tmp_path_factory):
+    """Two 1 s, 1 kHz recordings of the same arm with a sampled PID on quantized encoders, each
+    with its own excitation, and a guess off the truth."""
+    from identification.experiment import Experiment
+    from identification.recording import save_recording
+    from identification.synthesis import FourierTrajectory, RecordOptions, synthesize
+    from robotau_jax.params import load_params
+
+    tmp = tmp_path_factory.mktemp("joint")
+    p = load_params(TRUTH)
+    paths = []
+    for k in range(2):
+        traj = FourierTrajectory.random(np.random.default_rng(10 + k), 1.0, 3, (0.3, 0.05, 0.05))
+        ro = RecordOptions(duration=1.0, sample_rate=1000.0, controller_period=1e-3,
+                           excitation=Experiment(traj), motor_counts_per_rev=1024)
+        cols, meta = synthesize(p, seed=20 + k, opts=ro)
+        paths.append(save_recording(tmp / f"rec{k + 1}.csv", cols, meta)[0])
+    guess = {n: float(getattr(p, n)) * f for n, f in (("KT2v", 1.3), ("KT1h", 1 / 1.3), ("Jmv", 1.2))}
+    (tmp / "guess.json").write_text(json.dumps({**TRUE, **guess}))
+    return tmp, paths, p
+
+
+def test_joint_residuals_are_the_recordings_residuals_one_after_the_other(two_recordings):
+    tmp, paths, p = two_recordings
+    groups = [("KT2v",), ("KT1h",), ("Jmv", "Jp1v")]
+    probs = [Problem(load_recording(x), p, groups) for x in paths]
+    joint = Joint(probs)
+    z = np.array([0.1, -0.05, 0.02])
+    r = np.asarray(joint.primal_residual(z))
+    parts = [np.asarray(q.primal_residual(z)) for q in probs]
+    assert joint.m == r.size == sum(x.size for x in parts)
+    np.testing.assert_array_equal(r, np.concatenate(parts))
+    for got, want in zip(joint.split(r), parts):
+        np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="same groups"):
+        Joint([probs[0], Problem(load_recording(paths[1]), p, groups[:2])])
+
+
+def test_two_recordings_identified_together_determine_more_than_either(two_recordings, run_cli):
+    """The joint fit lands within 3σ of the truth, with each group's σ below the smaller of the
+    two recordings' own (their information adds), each recording's signals at their noise."""
+    tmp, paths, p = two_recordings
+    common = ["--estimate", GROUPS, "--init", str(tmp / "guess.json"), "--starts", "1",
+              "--window", "0", "--repeats", "16", "--no-progress"]
+    alone = []
+    for k, x in enumerate(paths):
+        rc, _ = run_cli("identify", str(x), *common, "--out", str(tmp / f"alone{k}.json"))
+        assert rc == 0
+        alone.append(json.loads((tmp / f"alone{k}.json").read_text()))
+    rc, d = run_cli("identify", *map(str, paths), *common, "--out", str(tmp / "joint.json"),
+                    "--plot", str(tmp / "joint.png"))
+    assert rc == 0, d
+    res = json.loads((tmp / "joint.json").read_text())
+    assert [r["recording"] for r in res["recordings"]] == [str(x) for x in paths]
+    assert res["uncertainty"]["method"] == "simulated repeats"
+    assert (tmp / "joint-1.png").exists() and (tmp / "joint-2.png").exists()
+    for name, g in res["groups"].items():
+        true = sum(TRUE[n] for n in g["members"])
+        assert abs(g["value"] / true - 1) < 3 * g["rel_std_pct"] / 100, (name, g, true)
+        own = min(a["groups"][name]["rel_std_pct"] for a in alone)
+        assert g["rel_std_pct"] < own, (name, g["rel_std_pct"], own)
+    for r in res["recordings"]:
+        assert 0.8 < r["fit"]["sigma_hat"] < 1.25, r["fit"]
+    assert not (tmp / "joint.json.ckpt.npz").exists() and not (tmp / "joint.json.first.ckpt.npz").exists()
+
+
+def test_joint_identification_refuses_a_recording_given_twice(two_recordings, run_cli):
+    tmp, paths, _ = two_recordings
+    rc, d = run_cli("identify", str(paths[0]), str(paths[0]), "--estimate", GROUPS,
+                    "--out", str(tmp / "twice.json"))
+    assert rc == 2 and "given twice" in d["error"], d
+    assert not (tmp / "twice.json").exists()
