@@ -49,6 +49,7 @@ from identification.optimal_design import (DesignOptions, _Design, design, predi
 from identification.identify import identify  # noqa: E402
 from identification.parametrization import BASE_GROUPS_UNKNOWN  # noqa: E402
 from identification.recording import save_recording  # noqa: E402
+from identification.statistics import REL_STD_MAX  # noqa: E402
 from identification.synthesis import RecordOptions, synthesize  # noqa: E402
 from robotau_jax.params import UNKNOWN_NAMES, load_params  # noqa: E402
 
@@ -264,7 +265,23 @@ def truths_report(res: dict) -> str:
                + f" s; every reported group within {worst['worst_error_pct']:.2f} % and "
                f"{max(e['worst_error_sigma'] for e in found):.2f}σ of its truth (the largest, {name} at truth seed "
                f"{worst['truth_seed']}, is {abs(gw['error_sigma']):.2f}σ of its σ of {gw['rel_std_pct']:.2g} %).")
+    out.append(identifiable_report(ts))
     return "\n\n".join(out)
+
+
+def identifiable_report(ts: list[dict]) -> str:
+    """The groups ``identify`` reports identifiable (relative σ below ``REL_STD_MAX``) at each
+    truth, and the worst error among them, in % and in σ."""
+    lim = 100 * REL_STD_MAX
+    per = [[(n, g) for n, g in e["groups"].items() if g["rel_std_pct"] is not None and g["rel_std_pct"] < lim]
+           for e in ts]
+    (pe, (npct, gpct)), (se, (nsig, gsig)) = (
+        max(((e, ng) for e, gs in zip(ts, per) for ng in gs), key=lambda x: abs(x[1][1][key]))
+        for key in ("error_pct", "error_sigma"))
+    return (f"The groups `identify` reports identifiable (relative σ below {lim:g} %): "
+            + ", ".join(str(len(gs)) for gs in per) + f" of 24; every one within {abs(gpct['error_pct']):.2f} % "
+            f"({npct} at truth seed {pe['truth_seed']}) and {abs(gsig['error_sigma']):.2f}σ ({nsig} at truth "
+            f"seed {se['truth_seed']}) of its truth.")
 
 
 def crb_check(p_true, opts: DesignOptions, exp, names, seeds: int, tmp: Path, first_seed: int,

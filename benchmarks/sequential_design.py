@@ -15,9 +15,10 @@ identification's estimate, the truth unknown to it, for ``--target`` alone or, w
 ``--criterion count``, for the most groups within 2 % (``robotau design --criterion count``);
 its recording has noise seed 400 + k.
 Reported for each identification: the groups within 2 % relative σ and each one's error
-against its truth; and the Cramér–Rao bound at the truth of the first experiment, the second,
-and the two together (the sum of their Fisher matrices: what one identification of both
-recordings would be bounded by). ``--seeds N``: N more recordings of the second experiment
+against its truth; the same for both recordings identified together (``robotau identify
+rec1.csv rec2.csv``, :func:`identification.joint.identify_joint`, from the same start); and the
+Cramér–Rao bound at the truth of the first experiment, the second, and the two together (the
+sum of their Fisher matrices: what the joint identification is bounded by). ``--seeds N``: N more recordings of the second experiment
 (noise seeds 600 + i), each identified from the truth: their spread against its bound, the
 design's simulated repeats and ``identify``'s own σ (``experiment_design.crb_check``).
 
@@ -33,6 +34,7 @@ import dataclasses
 import json
 import os
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -46,6 +48,7 @@ import numpy as np  # noqa: E402
 
 from identification.experiment import TARGET_REL_STD, crb  # noqa: E402
 from identification.identify import identify  # noqa: E402
+from identification.joint import identify_joint  # noqa: E402
 from identification.optimal_design import DesignOptions, design  # noqa: E402
 from robotau_jax.params import load_params  # noqa: E402
 
@@ -63,21 +66,36 @@ def bound_row(names, F) -> dict:
             "rel_std_pct": dict(zip(names, b.tolist()))}
 
 
+def worst_reported(s: dict):
+    """The groups within 2 % with the largest error in % and in σ: ``(name, row, name, row)``."""
+    reported = [(n, g) for n, g in s["groups"].items() if g["rel_std_pct"] <= 100 * TARGET_REL_STD]
+    n_pct, g_pct = max(reported, key=lambda ng: abs(ng[1]["error_pct"]))
+    n_sig, g_sig = max(reported, key=lambda ng: abs(ng[1]["error_sigma"]))
+    return n_pct, g_pct, n_sig, g_sig
+
+
+def joint_cell(b: dict | None) -> str:
+    if b is None:
+        return "not run"
+    n_pct, g_pct, n_sig, g_sig = worst_reported(b)
+    return (f"{b['n_within_2pct']}, {n_pct} {g_pct['error_pct']:+.3g} %, {n_sig} {g_sig['error_sigma']:+.2f}σ, "
+            f"{b['identify_wall_s']:.0f} s")
+
+
 def report(paths) -> str:
     """One row per run: each identification's groups within 2 %, the worst error among them
     (in % and in σ) and its time, the groups the second leaves short, and the bound's count at
     the truth for the first, the second and both."""
     rows = ["| truth | second designed for | first: groups within 2 %, identify | second: groups within 2 % "
             "(at the estimate, by the design), identify | worst reported error in the second | short of 2 % "
-            "in the second [%] | by the bound at the truth: first, second, both |",
-            "|---:|---|---|---|---|---|---|"]
+            "in the second [%] | both together: groups within 2 %, worst error, identify | by the bound at "
+            "the truth: first, second, both |",
+            "|---:|---|---|---|---|---|---|---|"]
     for path in paths:
         r = json.loads(Path(path).read_text())
         f, s = r["first"], r["second"]
         at_est = s.get("designed_n_within_2pct_at_estimate")
-        reported = [(n, g) for n, g in s["groups"].items() if g["rel_std_pct"] <= 100 * TARGET_REL_STD]
-        n_pct, g_pct = max(reported, key=lambda ng: abs(ng[1]["error_pct"]))
-        n_sig, g_sig = max(reported, key=lambda ng: abs(ng[1]["error_sigma"]))
+        n_pct, g_pct, n_sig, g_sig = worst_reported(s)
         short = ", ".join(f"{n} {g['rel_std_pct']:.3g}" for n, g in s["groups"].items()
                           if g["rel_std_pct"] > 100 * TARGET_REL_STD)
         b = r["bound_at_truth"]
@@ -85,6 +103,7 @@ def report(paths) -> str:
                     f"{f['n_within_2pct']}, {f['identify_wall_s']:.0f} s | {s['n_within_2pct']}"
                     + ("" if at_est is None else f" ({at_est})") + f", {s['identify_wall_s']:.0f} s | "
                     f"{n_pct} {g_pct['error_pct']:+.3g} %, {n_sig} {g_sig['error_sigma']:+.2f}σ | {short} | "
+                    f"{joint_cell(r.get('both'))} | "
                     f"{b['first']['n_within_2pct']}, "
                     f"{b['second']['n_within_2pct']}, {b['both']['n_within_2pct']} |")
     return "\n".join(rows)
@@ -139,6 +158,16 @@ def main(argv=None) -> int:
     s = res["second"]
     print(f"second: {s['n_within_2pct']}/24 within 2 %, identify {s['identify_wall_s']:.0f} s", flush=True)
 
+    t0 = time.perf_counter()
+    rj = identify_joint([csv1, csv2], estimate="unknown", init=start, out=tmp / "both.json", progress=False)
+    res["both"] = {"identify_wall_s": time.perf_counter() - t0, **E.scored(rj, p_true, names),
+                   "joint_iterations": rj["iterations"],
+                   "recordings": [{"sigma_hat": x["fit"]["sigma_hat"],
+                                   "substeps_per_sample": x["integration"]["substeps_per_sample"]}
+                                  for x in rj["recordings"]]}
+    b = res["both"]
+    print(f"both together: {b['n_within_2pct']}/24 within 2 %, identify {b['identify_wall_s']:.0f} s", flush=True)
+
     F1, F2 = E.fisher(p_true, opts, d1["experiment"]), E.fisher(p_true, opts, d2["experiment"])
     res["bound_at_truth"] = {"first": bound_row(names, F1), "second": bound_row(names, F2),
                              "both": bound_row(names, F1 + F2)}
@@ -147,6 +176,7 @@ def main(argv=None) -> int:
     if a.seeds > 1:
         res["second"]["crb_check"] = E.crb_check(p_true, dataclasses.replace(opts, repeats=DesignOptions().repeats),
                                                  d2["experiment"], names, a.seeds, tmp, first_seed=600)
+    shutil.rmtree(tmp)
     out = Path(a.json_out)
     part = out.with_suffix(".json.tmp")
     part.write_text(json.dumps(res, indent=1, default=float) + "\n")

@@ -516,7 +516,9 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
                 "cost": _f(0.5 * float(r @ r)), "sigma_hat": math.sqrt(st["sigma2"]),
                 "sigma_hat_per_signal": {c: _f(v) for c, v in zip(prob.signals, per_signal)},
                 "drives": {d: {"sigma_hat": _f(s), "excess_sd": _f(e)} for d, (s, e) in per_drive.items()},
-                "simulation_ok": bool(ok)},
+                "simulation_ok": bool(ok),
+                # where a fit continued from this one (identify_joint) starts its damping
+                "lm_damping": _f(np.asarray(run["damping"]).reshape(-1)[best]) if optimizer == "lm" else None},
         "warnings": warnings,
         "converged": bool(done_at[best] >= 0),
         "iterations": int(done_at[best]) if done_at[best] >= 0 else int(run["iterations"]),

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from robotau_jax.models import get_model
-from robotau_jax.params import load_params, preset
+from robotau_jax.params import Params, load_params, preset
 
 from . import solve
 from .identify import (STEP_CHECK_ROUNDS, Problem, _estimates, _polish, _Steps,
@@ -111,7 +111,8 @@ def _steps_at(steps: _Steps, prob: Problem, z, where: str) -> Problem:
     return steps(substeps(prob.model, p_z, loop_setup(prob.rec, p_z, measured_feedback=False)))
 
 
-def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None, init=None,
+def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
+                   init: str | os.PathLike | Params | None = None,
                    preset_name: str = "thesis_tables", model: str = "lagrange",
                    out: str | os.PathLike | None = None, plot: str | os.PathLike | None = None,
                    resume: bool = False, n_starts: int | None = None, spread: float | None = None,
@@ -137,7 +138,8 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None, ini
     inputs = [x for r in recs for x in (r.path, r.sidecar)] + (
         [init] if isinstance(init, (str, os.PathLike)) else [])
     check_outputs([out, ck, ck_first], inputs, figures=figures)
-    p0 = load_params(init, base=preset_name) if init is not None else preset(preset_name)
+    p0 = init if isinstance(init, Params) else (
+        load_params(init, base=preset_name) if init is not None else preset(preset_name))
     groups = parse_estimate(estimate)
 
     log(f"joint identification of {len(recs)} recordings: {paths[0].name} first, alone")
@@ -157,7 +159,8 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None, ini
         f"({joint.m} residuals; RK4 steps per sample {', '.join(str(q.n_sub) for q in probs)})")
     run = solve.run(joint, z0[None], optimizer="lm", max_iter=max_iter, lr=0.0, checkpoint=ck,
                     resume=resume, progress=progress, callback=None,
-                    fingerprint=joint.fingerprint(extra=("joint", z0.tolist())))
+                    fingerprint=joint.fingerprint(extra=("joint", z0.tolist())),
+                    damping0=first["fit"]["lm_damping"])
     # each recording's integration checked again at the joint estimate
     for _ in range(STEP_CHECK_ROUNDS):
         z = run["Z"][0]
