@@ -37,14 +37,14 @@ from robotau_jax.models import get_model
 from robotau_jax.params import Params, load_params, preset
 
 from . import solve
-from .identify import (STEP_CHECK_ROUNDS, Problem, _estimates, _polish, _Steps,
+from .identify import (STEP_CHECK_COST, STEP_CHECK_ROUNDS, Problem, _estimates, _polish, _Steps,
                        _with_repeats, drive_levels, finer_steps, fit_warnings, identify)
 from .io import DataError, check_outputs, write_json
-from .parametrization import parse_estimate
+from .parametrization import group_initial_values, group_name, parse_estimate, scale_groups
 from .plots import plot_identification
 from .progress import log
 from .recording import load_recording
-from .replay import loop_setup, substeps
+from .replay import loop_setup, reads_recorded_encoders, substeps
 from .repeats import N_REPEATS, linearised_errors, repeat_residuals
 from .statistics import covariance, relative_errors
 
@@ -102,13 +102,14 @@ class Joint:
         return h.hexdigest()[:16]
 
 
-def _steps_at(steps: _Steps, prob: Problem, z, where: str) -> Problem:
+def _steps_at(steps: _Steps, z, where: str) -> Problem:
     """The recording's problem with the steps its integration needs at ``z``: checked by
-    doubling for a replay on the recorded encoders, else the closed loop's rule at ``z``."""
-    if prob.measured_feedback:
+    doubling for a replay on the recorded encoders (whose integration error accumulates over
+    the recording), else the closed loop's rule at ``z``."""
+    if reads_recorded_encoders(steps.rec):
         return steps(steps.fine(z, where))
-    p_z = prob.params(jnp.asarray(z))
-    return steps(substeps(prob.model, p_z, loop_setup(prob.rec, p_z, measured_feedback=False)))
+    p_z = scale_groups(steps.p0, [tuple(g) for g in steps.groups], jnp.asarray(z))
+    return steps(substeps(get_model(steps.model), p_z, loop_setup(steps.rec, p_z)))
 
 
 def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
@@ -147,13 +148,10 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
                      resume=resume, n_starts=n_starts, spread=spread, seed=seed, max_iter=max_iter,
                      highpass_hz=highpass_hz, window_s=window_s, repeats=0, progress=progress,
                      checkpoint=ck_first)
-    probs, steps = [], []
-    for rec in recs:
-        steps.append(_Steps(rec, p0, groups, model=model, highpass_hz=highpass_hz))
-        probs.append(Problem(rec, p0, groups, model=model, highpass_hz=highpass_hz,
-                             n_sub=substeps(get_model(model), p0, loop_setup(rec, p0))))
-    z0 = np.log(np.array([first["groups"][n]["value"] for n in probs[0].names]) / probs[0].g0)
-    probs = [_steps_at(s, q, z0, "first recording's estimate") for s, q in zip(steps, probs)]
+    z0 = np.log(np.array([first["groups"][group_name(g)]["value"] for g in groups])
+                / group_initial_values(p0, groups))
+    steps = [_Steps(rec, p0, groups, model=model, highpass_hz=highpass_hz) for rec in recs]
+    probs = [_steps_at(s, z0, "first recording's estimate") for s in steps]
     joint = Joint(probs)
     log(f"joint fit of {', '.join(p.name for p in paths)} from {paths[0].name}'s estimate "
         f"({joint.m} residuals; RK4 steps per sample {', '.join(str(q.n_sub) for q in probs)})")
@@ -172,12 +170,20 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
                  for s, q, f in zip(steps, probs, finer)]
         joint = Joint(probs)
         run = _polish(joint, run, max_iter=max_iter, progress=progress, callback=None)
+    else:
+        for s, q in zip(steps, probs):
+            if q.measured_feedback:
+                s.check(q.n_sub, run["Z"][0], "joint estimate")
 
     result = _finish(joint, run, steps, repeats=repeats, seed=seed)
     result["first_recording"] = {k: first[k] for k in (
         "recording", "converged", "iterations", "identifiable", "starts", "window_start", "wall_time_s")}
     result["first_recording"]["fit"] = first["fit"]
-    result["warnings"] = [f"{paths[0].name} alone: {w}" for w in first["warnings"]] + result["warnings"]
+    result["warnings"] = [f"{paths[0].name} alone: {w}" for w in first["warnings"]] + result["warnings"] + [
+        f"{Path(q.rec.path).name}: doubling its {q.n_sub} RK4 steps per sample still changes its simulated "
+        f"signals by {s.checks[-1]['doubling_error']:.3g} (½Σ(Δr)², noise units) at the estimate; the "
+        "estimates may carry the integration's error"
+        for s, q in zip(steps, joint.problems) if s.checks and s.checks[-1]["doubling_error"] > STEP_CHECK_COST]
     result["wall_time_s"] = float(time.perf_counter() - t_start)
     if not result["fit"]["simulation_ok"]:
         raise RuntimeError("the closed-loop simulation of a recording fails at the joint estimate; "
