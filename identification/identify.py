@@ -423,23 +423,35 @@ def best_fit(prob: Problem, run: dict, k: int):
     return sim, r, J
 
 
-def _with_repeats(z, st: dict, rep: dict, t0: float) -> tuple[np.ndarray, dict, dict]:
-    """The estimate corrected by the simulated repeats ``rep`` (:func:`~identification.repeats.corrected`),
-    its statistics with the repeats' σ, and the result's ``uncertainty``."""
-    gn_std = st["std"]
-    z_c, std = corrected(z, st, rep)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        shift = np.abs(z_c - z) / gn_std
-        wider = std / gn_std
-    fin = np.isfinite(gn_std) & (gn_std <= BIAS_DIRECTIONS_STD)
-    uncertainty = {"method": "simulated repeats", "repeats": rep["n"],
-                   "wall_s": time.perf_counter() - t0,
-                   "max_bias_in_gauss_newton_sigma": _f(np.max(shift[fin], initial=0.0)),
-                   "max_std_over_gauss_newton": _f(np.max(wider[fin], initial=0.0))}
-    log(f"simulated repeats: {rep['n']} runs of the experiment at the estimate in "
-        f"{uncertainty['wall_s']:.0f} s; bias removed (up to {uncertainty['max_bias_in_gauss_newton_sigma']:.2g} "
-        f"Gauss–Newton σ), σ up to {uncertainty['max_std_over_gauss_newton']:.2g}× the Gauss–Newton σ")
-    return z_c, {**st, "std": std}, uncertainty
+def _estimated(prob, z, J: np.ndarray, r: np.ndarray, repeat: Callable[[], dict] | None) -> tuple[dict, dict]:
+    """A result's estimates from the fit's minimum ``z`` (its residuals ``r``, Jacobian ``J``):
+    the Gauss–Newton statistics, or with ``repeat`` (the simulated repeats at ``z``,
+    :mod:`identification.repeats`) the estimate corrected for their bias and their σ; returns
+    the result's fields ``estimated`` … ``singular_values`` and the statistics."""
+    st = covariance(J, r)
+    gn_std, z_fit = st["std"], z
+    uncertainty = {"method": "gauss-newton"}
+    if repeat is not None:
+        t0 = time.perf_counter()
+        rep = repeat()
+        z, std = corrected(z_fit, st, rep)
+        st = {**st, "std": std}
+        with np.errstate(invalid="ignore", divide="ignore"):
+            shift = np.abs(z - z_fit) / gn_std
+            wider = std / gn_std
+        fin = np.isfinite(gn_std) & (gn_std <= BIAS_DIRECTIONS_STD)
+        uncertainty = {"method": "simulated repeats", "repeats": rep["n"],
+                       "wall_s": time.perf_counter() - t0,
+                       "max_bias_in_gauss_newton_sigma": _f(np.max(shift[fin], initial=0.0)),
+                       "max_std_over_gauss_newton": _f(np.max(wider[fin], initial=0.0))}
+        log(f"simulated repeats: {rep['n']} runs of the experiment at the estimate in "
+            f"{uncertainty['wall_s']:.0f} s; bias removed (up to {uncertainty['max_bias_in_gauss_newton_sigma']:.2g} "
+            f"Gauss–Newton σ), σ up to {uncertainty['max_std_over_gauss_newton']:.2g}× the Gauss–Newton σ")
+    params, groups, ident, unid = _estimates(prob, z, z_fit, st, gn_std, repeated=repeat is not None)
+    return {"estimated": prob.names, "parameters": params, "groups": groups, "uncertainty": uncertainty,
+            "correlation": {"names": prob.names, "matrix": np.round(st["corr"], 6).tolist()},
+            "identifiable": ident, "unidentifiable": unid,
+            "singular_values": (st["s"] / st["s"][0] if st["s"][0] > 0 else st["s"]).tolist()}, st
 
 
 def _estimates(prob, z, z_fit, st: dict, gn_std, *, repeated: bool) -> tuple[dict, dict, list, list]:
@@ -477,17 +489,11 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
     final = np.asarray(run["loss"], float)
     final = np.where(np.isfinite(final), final, np.inf)
     best = int(np.argmin(final))
-    z = z_fit = run["Z"][best]
+    z = run["Z"][best]
     sim, r, J = best_fit(prob, run, best)
     ok = bool(np.all(np.isfinite(r)))
-    st = covariance(J, r)
-    gn_std = st["std"]
-    uncertainty = {"method": "gauss-newton"}
-    if repeats and prob.measured_feedback and ok:
-        t0 = time.perf_counter()
-        z, st, uncertainty = _with_repeats(z, st, simulated_repeats(prob, z, J, n=repeats, seed=seed), t0)
-    params, groups, ident, unid = _estimates(prob, z, z_fit, st, gn_std,
-                                             repeated=uncertainty["method"] != "gauss-newton")
+    estimates, st = _estimated(prob, z, J, r, (lambda: simulated_repeats(prob, z, J, n=repeats, seed=seed))
+                               if repeats and prob.measured_feedback and ok else None)
     done_at = run["done_at"]
     per_signal = np.sqrt(np.mean(np.asarray(r).reshape(-1, len(prob.signals)) ** 2, axis=0))
     per_drive = drive_levels(prob.groups, list(prob.signals), np.asarray(r))
@@ -504,14 +510,7 @@ def finish(prob: Problem, run: dict, Z0: np.ndarray, *, optimizer: str, t_start:
         "model": prob.model_name, "optimizer": optimizer, "highpass_hz": prob.highpass_hz,
         "controller_reads": "recorded encoders" if prob.measured_feedback else "model encoders",
         "signals": list(prob.signals), "n_residuals": prob.m,
-        "estimated": prob.names,
-        "parameters": params,
-        "groups": groups,
-        "uncertainty": uncertainty,
-        "correlation": {"names": prob.names, "matrix": np.round(st["corr"], 6).tolist()},
-        "identifiable": ident,
-        "unidentifiable": unid,
-        "singular_values": (st["s"] / st["s"][0] if st["s"][0] > 0 else st["s"]).tolist(),
+        **estimates,
         "fit": {"rel_err_pct": relative_errors(sim, prob.meas, prob.signals),
                 "cost": _f(0.5 * float(r @ r)), "sigma_hat": math.sqrt(st["sigma2"]),
                 "sigma_hat_per_signal": {c: _f(v) for c, v in zip(prob.signals, per_signal)},

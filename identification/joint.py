@@ -37,8 +37,8 @@ from robotau_jax.models import get_model
 from robotau_jax.params import Params, load_params, preset
 
 from . import solve
-from .identify import (STEP_CHECK_COST, STEP_CHECK_ROUNDS, Problem, _estimates, _polish, _Steps,
-                       _with_repeats, drive_levels, finer_steps, fit_warnings, identify)
+from .identify import (STEP_CHECK_COST, STEP_CHECK_ROUNDS, Problem, _estimated, _polish, _Steps,
+                       drive_levels, finer_steps, fit_warnings, identify)
 from .io import DataError, check_outputs, write_json
 from .parametrization import group_initial_values, group_name, parse_estimate, scale_groups
 from .plots import plot_identification
@@ -46,7 +46,7 @@ from .progress import log
 from .recording import load_recording
 from .replay import loop_setup, reads_recorded_encoders, substeps
 from .repeats import N_REPEATS, linearised_errors, repeat_residuals
-from .statistics import covariance, relative_errors
+from .statistics import relative_errors
 
 
 class Joint:
@@ -201,20 +201,16 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
 
 
 def _finish(joint: Joint, run: dict, steps: list[_Steps], *, repeats: int, seed: int) -> dict:
-    z = z_fit = run["Z"][0]
+    z = run["Z"][0]
     r, J = joint.residual_and_jacobian(run)
     ok = bool(np.all(np.isfinite(r)))
-    st = covariance(J, r)
-    gn_std = st["std"]
-    uncertainty = {"method": "gauss-newton"}
-    if repeats and joint.measured_feedback and ok:
-        t0 = time.perf_counter()
+
+    def repeat():
         # each recording's repeats with their own noise: independent experiments
-        rep = linearised_errors([repeat_residuals(q, z, n=repeats, seed=seed + k)
-                                 for k, q in enumerate(joint.problems)], J)
-        z, st, uncertainty = _with_repeats(z, st, rep, t0)
-    params, groups, ident, unid = _estimates(joint, z, z_fit, st, gn_std,
-                                             repeated=uncertainty["method"] != "gauss-newton")
+        return linearised_errors([repeat_residuals(q, z, n=repeats, seed=seed + k)
+                                  for k, q in enumerate(joint.problems)], J)
+
+    estimates, st = _estimated(joint, z, J, r, repeat if repeats and joint.measured_feedback and ok else None)
     recordings, warnings = [], []
     for q, rq, s in zip(joint.problems, joint.split(r), steps):
         sim = q.meas + rq.reshape(q.meas.shape) * q.sigma
@@ -241,14 +237,7 @@ def _finish(joint: Joint, run: dict, steps: list[_Steps], *, repeats: int, seed:
         "recordings": recordings,
         "model": joint.problems[0].model_name, "optimizer": "lm", "highpass_hz": joint.problems[0].highpass_hz,
         "n_residuals": joint.m,
-        "estimated": joint.names,
-        "parameters": params,
-        "groups": groups,
-        "uncertainty": uncertainty,
-        "correlation": {"names": joint.names, "matrix": np.round(st["corr"], 6).tolist()},
-        "identifiable": ident,
-        "unidentifiable": unid,
-        "singular_values": (st["s"] / st["s"][0] if st["s"][0] > 0 else st["s"]).tolist(),
+        **estimates,
         "fit": {"cost": float(0.5 * r @ r), "sigma_hat": math.sqrt(st["sigma2"]), "simulation_ok": ok},
         "warnings": warnings,
         "converged": bool(done_at[0] >= 0),
