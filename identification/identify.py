@@ -277,10 +277,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     result["integration"] = {"method": "adaptive" if prob.adaptive else "rk4 fixed steps",
                              "substeps_per_sample": prob.n_sub, "step_doubling": checks}
     if checks and checks[-1]["doubling_error"] > STEP_CHECK_COST:
-        result["warnings"].append(
-            f"integration: doubling the {prob.n_sub} RK4 steps per sample still changes the simulated "
-            f"signals by {checks[-1]['doubling_error']:.3g} (½Σ(Δr)², noise units) at the estimate; "
-            "the estimates may carry the integration's error")
+        result["warnings"].append(steps_warning(prob.n_sub, checks[-1]["doubling_error"]))
     result["window_start"] = window
     result["multistart"] = {"starts": int(n_starts), "spread": float(spread), "window_s": window_s}
     if not result["fit"]["simulation_ok"]:
@@ -408,19 +405,29 @@ def _polish(prob: Problem, run: dict, *, max_iter: int, progress: bool, callback
     return fine
 
 
+def final_residuals(prob, run: dict, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Start ``k``'s noise-scaled residuals and their Jacobian at its result: from the solver's
+    last evaluation where it made one (LM), else by a fresh simulation (``prob``: a
+    :class:`Problem` or anything with its ``residual`` and ``jacobian``)."""
+    if run.get("final") is not None:
+        return run["final"]["r"][k] / run["scale"][k], run["final"]["J"][k] / run["scale"][k]
+    z = run["Z"][k]
+    return np.asarray(prob.residual(jnp.asarray(z), forward=False)), prob.jacobian(z)
+
+
 def best_fit(prob: Problem, run: dict, k: int):
     """Start ``k``'s simulated signals (n, signals), its noise-scaled residuals and their
-    Jacobian at its result: from the solver's last evaluation where it made one (LM), else by
-    a fresh simulation."""
-    if run.get("final") is not None:
-        r = run["final"]["r"][k] / run["scale"][k]
-        J = run["final"]["J"][k] / run["scale"][k]
-    else:
-        z = run["Z"][k]
-        r = np.asarray(prob.residual(jnp.asarray(z), forward=False))
-        J = prob.jacobian(z)
+    Jacobian at its result (:func:`final_residuals`)."""
+    r, J = final_residuals(prob, run, k)
     sim = prob.meas + r.reshape(prob.meas.shape) * prob.sigma
     return sim, r, J
+
+
+def steps_warning(n_sub: int, err: float) -> str:
+    """What a result says when doubling its ``n_sub`` RK4 steps still moves its signals by ``err``."""
+    return (f"integration: doubling the {n_sub} RK4 steps per sample still changes the simulated "
+            f"signals by {err:.3g} (½Σ(Δr)², noise units) at the estimate; "
+            "the estimates may carry the integration's error")
 
 
 def _estimated(prob, z, J: np.ndarray, r: np.ndarray, repeat: Callable[[], dict] | None) -> tuple[dict, dict]:

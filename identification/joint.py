@@ -38,7 +38,7 @@ from robotau_jax.params import Params, load_params, preset
 
 from . import solve
 from .identify import (STEP_CHECK_COST, STEP_CHECK_ROUNDS, Problem, _estimated, _polish, _Steps,
-                       drive_levels, finer_steps, fit_warnings, identify)
+                       drive_levels, final_residuals, finer_steps, fit_warnings, identify, steps_warning)
 from .io import DataError, check_outputs, write_json
 from .parametrization import group_initial_values, group_name, parse_estimate, scale_groups
 from .plots import plot_identification
@@ -75,15 +75,6 @@ class Joint:
 
     def jacobian(self, z) -> np.ndarray:
         return np.asarray(self._jac(jnp.asarray(z)))
-
-    def residual_and_jacobian(self, run: dict):
-        """The residuals and Jacobian at ``run``'s estimate: the solver's last evaluation where
-        it made one there, else fresh ones."""
-        if run.get("final") is not None:
-            return (np.asarray(run["final"]["r"][0] / run["scale"][0]),
-                    np.asarray(run["final"]["J"][0] / run["scale"][0]))
-        z = run["Z"][0]
-        return np.asarray(self.residual(jnp.asarray(z), forward=False)), self.jacobian(z)
 
     def params(self, z):
         return self.problems[0].params(z)
@@ -180,15 +171,13 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
         "recording", "converged", "iterations", "identifiable", "starts", "window_start", "wall_time_s")}
     result["first_recording"]["fit"] = first["fit"]
     result["warnings"] = [f"{paths[0].name} alone: {w}" for w in first["warnings"]] + result["warnings"] + [
-        f"{Path(q.rec.path).name}: doubling its {q.n_sub} RK4 steps per sample still changes its simulated "
-        f"signals by {s.checks[-1]['doubling_error']:.3g} (½Σ(Δr)², noise units) at the estimate; the "
-        "estimates may carry the integration's error"
+        f"{Path(q.rec.path).name}: {steps_warning(q.n_sub, s.checks[-1]['doubling_error'])}"
         for s, q in zip(steps, joint.problems) if s.checks and s.checks[-1]["doubling_error"] > STEP_CHECK_COST]
     result["wall_time_s"] = float(time.perf_counter() - t_start)
     if not result["fit"]["simulation_ok"]:
         raise RuntimeError("the closed-loop simulation of a recording fails at the joint estimate; "
                            "no result written")
-    for f, q, r in zip(figures, joint.problems, joint.split(joint.residual_and_jacobian(run)[0])):
+    for f, q, r in zip(figures, joint.problems, joint.split(np.asarray(final_residuals(joint, run, 0)[0]))):
         sim = q.meas + r.reshape(q.meas.shape) * q.sigma
         plot_identification(f, q.rec.t, q.signals, q.meas, sim, run, result, q.g0,
                             title=f"joint identification: {Path(q.rec.path).name}")
@@ -202,7 +191,7 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
 
 def _finish(joint: Joint, run: dict, steps: list[_Steps], *, repeats: int, seed: int) -> dict:
     z = run["Z"][0]
-    r, J = joint.residual_and_jacobian(run)
+    r, J = map(np.asarray, final_residuals(joint, run, 0))
     ok = bool(np.all(np.isfinite(r)))
 
     def repeat():
