@@ -106,11 +106,12 @@ def _write(d: Path, name: str, content: str | bytes) -> None:
 
 def REC(name: str = "rec", *, meta: Callable[[dict], dict | None] | None = None,
         sidecar_text: Callable[[dict], str | bytes] | None = None,
-        csv_text: Callable[[str], str | bytes] | None = None, sidecar: bool = True):
-    """The cut recording as NAME.csv + NAME.json; ``meta`` edits the sidecar dict,
-    ``sidecar_text``/``csv_text`` write raw text or bytes instead."""
+        csv_text: Callable[[str], str | bytes] | None = None, sidecar: bool = True,
+        rows: int = REC_ROWS):
+    """The cut recording (its first ``rows`` samples) as NAME.csv + NAME.json; ``meta`` edits
+    the sidecar dict, ``sidecar_text``/``csv_text`` write raw text or bytes instead."""
     def f(d: Path):
-        text, m = _cut_recording()
+        text, m = _cut_recording(rows)
         _write(d, f"{name}.csv", csv_text(text) if csv_text else text)
         if not sidecar:
             return
@@ -334,6 +335,7 @@ def _sidecar_raw(key: str, token: str):
 
 def cases() -> list[Case]:
     P, R, U = PARAMS(), REC(), VOLTS()
+    R2 = REC("rec2", rows=REC_ROWS - 10)          # a second recording (other data) of the same arm
     G = FILE("G.json", json.dumps(GAINS_OK) + "\n")
     L = []
     add = L.append
@@ -356,6 +358,10 @@ def cases() -> list[Case]:
           culprit=("rec.csv",)))
     add(C(k, "identify --out equal to the recording's sidecar", _identify("--json", out="rec.json"), R,
           culprit=("rec.json",)))
+    add(C(k, "identify A.csv B.csv --out equal to B's sidecar", _identify("--json", rec="rec.csv rec2.csv",
+          out="rec2.json"), R, R2, culprit=("rec2.json",)))
+    add(C(k, "identify A.csv B.csv --out equal to B", _identify("--json", rec="rec.csv rec2.csv",
+          out="rec2.csv"), R, R2, culprit=("rec2.csv",)))
     add(C(k, "identify --out the sidecar, spelt sub/../rec.json",
           _identify("--json", out="sub/../rec.json"), R, DIR("sub"), culprit=("rec.json",)))
     add(C(k, "identify --out a symlink to the sidecar", _identify("--json", out="link.json"), R,
@@ -440,6 +446,10 @@ def cases() -> list[Case]:
           culprit=("nothere.csv",)))
     add(C(k, "missing recording", _identify("--json", rec="nothere.csv"), culprit=("nothere.csv",)))
     add(C(k, "missing sidecar", _identify("--json"), REC(sidecar=False), culprit=("rec.json",)))
+    add(C(k, "identify A.csv B.csv, B missing", _identify("--json", rec="rec.csv nothere.csv"), R,
+          culprit=("nothere.csv",)))
+    add(C(k, "identify A.csv B.csv, B's sidecar missing", _identify("--json", rec="rec.csv rec2.csv"), R,
+          REC("rec2", rows=REC_ROWS - 10, sidecar=False), culprit=("rec2.json",)))
     add(C(k, "missing --init", _identify("--init nothere.json --json"), R, culprit=("nothere.json",)))
     add(C(k, "missing --params", "validate rec.csv --params nothere.json --json", R,
           culprit=("nothere.json",)))
@@ -741,6 +751,14 @@ def cases() -> list[Case]:
     k = "6"
     add(C(k, "identify --plot R.txt (not a figure format)", _identify("--plot R.txt --json"), R,
           culprit=("R.txt",), max_wall=FAST_S))
+    add(C(k, "identify A.csv A.csv (a recording twice)", _identify("--json", rec="rec.csv rec.csv"), R,
+          culprit=("rec.csv",), max_wall=FAST_S))
+    add(C(k, "identify A.csv sub/../A.csv", _identify("--json", rec="rec.csv sub/../rec.csv"), R,
+          DIR("sub"), culprit=("rec.csv",), max_wall=FAST_S))
+    add(C(k, "identify A.csv B.csv, B a copy of A", _identify("--json", rec="rec.csv rec2.csv"), R,
+          REC("rec2"), culprit=("rec2.csv", "rec.csv"), max_wall=FAST_S))
+    add(C(k, "identify A.csv B.csv --optimizer optax", _identify("--optimizer optax --json",
+          rec="rec.csv rec2.csv"), R, R2, culprit=("--optimizer",), max_wall=FAST_S))
     add(C(k, "sweep --metric bogus", f"{SWEEP} --out W.csv --plot W.png --metric bogus --json",
           culprit=("bogus",), max_wall=FAST_S))
     add(C(k, "sweep --metric bogus without --plot", f"{SWEEP} --out W.csv --metric bogus --json",
@@ -826,6 +844,9 @@ def cases() -> list[Case]:
     add(C(k, "new recording CSV and sidecar", f"{RECORD} --out X.csv --seed 1 --json", P, expect="ok",
           modes={"X.csv": None, "X.json": None}))
     add(C(k, "new tune result", "tune --steps 1 --out TU.json --json", expect="ok", modes={"TU.json": None}))
+    add(C(k, "new result and a figure per recording, two recordings together",
+          _identify("--plot F.png --json", rec="rec.csv rec2.csv"), R, R2, expect="ok",
+          modes={"R.json": None, "F-1.png": None, "F-2.png": None}))
     add(C(k, "new track figure", "track --plot TR.png --json", expect="ok", modes={"TR.png": None}))
     return L
 

@@ -120,9 +120,14 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
     if len(paths) < 2:
         raise ValueError("identify_joint: give at least two recordings (one is identify's)")
     recs = [load_recording(p) for p in paths]
+    data = [hashlib.sha256(Path(r.path).read_bytes()).digest() for r in recs]
     for k, rec in enumerate(recs):
         if any(Path(rec.path).resolve() == Path(o.path).resolve() for o in recs[:k]):
             raise DataError(f"{rec.path}: given twice; a recording counts once")
+        # a copy would count the same noise twice and halve every σ
+        same = [o for o, d in zip(recs[:k], data) if d == data[k]]
+        if same:
+            raise DataError(f"{rec.path}: the same data as {same[0].path} (a copy); a recording counts once")
     figures = [] if plot is None else [Path(plot).with_name(f"{Path(plot).stem}-{k + 1}{Path(plot).suffix}")
                                        for k in range(len(recs))]
     ck = Path(str(out) + ".ckpt.npz") if out is not None else None

@@ -91,3 +91,11 @@ def test_joint_identification_refuses_a_recording_given_twice(two_recordings, ru
                     "--out", str(tmp / "twice.json"))
     assert rc == 2 and "given twice" in d["error"], d
     assert not (tmp / "twice.json").exists()
+    copy = tmp / "copy" / "rec2.csv"
+    copy.parent.mkdir()
+    copy.write_bytes(paths[0].read_bytes())
+    copy.with_suffix(".json").write_bytes(paths[0].with_suffix(".json").read_bytes())
+    rc, d = run_cli("identify", str(paths[0]), str(copy), "--estimate", GROUPS,
+                    "--out", str(tmp / "twice.json"))
+    assert rc == 2 and "the same data as" in d["error"] and str(copy) in d["error"], d
+    assert not (tmp / "twice.json").exists()
