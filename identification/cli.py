@@ -11,6 +11,7 @@ import argparse
 import importlib
 import json
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -179,9 +180,26 @@ def main(argv: list[str] | None = None) -> int:
     return run_guarded(f"robotau {args.command}", checked, args)
 
 
+def console() -> None:
+    """The ``robotau`` program: :func:`main` with Ctrl-C stopping long work at its next step
+    (:func:`identification.progress.catch_interrupts`), and ignored once the command has
+    returned, its results written: while the interpreter shuts down Python would only print it
+    as an ignored exception, with a traceback."""
+    from identification.progress import catch_interrupts
+
+    catch_interrupts()
+    try:
+        rc = main()
+    except KeyboardInterrupt:            # before a command started (importing JAX)
+        print("robotau: interrupted", file=sys.stderr, flush=True)
+        rc = 130
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
     # ``python -m identification.cli``: run the package's own module, whose classes the
     # commands import (this file runs as a second module, ``__main__``)
-    from identification.cli import main as _main
+    from identification.cli import console as _console
 
-    sys.exit(_main())
+    _console()

@@ -235,3 +235,31 @@ def test_compilation_cache_folder_from_the_environment(tmp_path, monkeypatch):
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_ctrl_c_python_drops_in_a_finaliser_stops_the_next_step_of_long_work():
+    """Python drops an exception raised in a ``__del__``: the Ctrl-C it carried must still
+    stop the loop at its next progress step instead of letting the run go on."""
+    import signal
+
+    from identification import progress
+
+    old = signal.getsignal(signal.SIGINT)
+    try:
+        progress.catch_interrupts()
+        handler = signal.getsignal(signal.SIGINT)
+
+        class Finaliser:
+            def __del__(self):
+                handler(signal.SIGINT, None)          # raises KeyboardInterrupt, dropped
+
+        f = Finaliser()
+        del f
+        bar = progress.progress_bar(3, "work", enabled=False)
+        with pytest.raises(KeyboardInterrupt):
+            bar.update(1)
+    finally:
+        signal.signal(signal.SIGINT, old)
+        progress._interrupted = False
+    progress.progress_bar(3, "work", enabled=False).update(1)     # without Ctrl-C: no stop
