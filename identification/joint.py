@@ -103,6 +103,19 @@ def _steps_at(steps: _Steps, z, where: str) -> Problem:
     return steps(substeps(get_model(steps.model), p_z, loop_setup(steps.rec, p_z)))
 
 
+def _first_steps(steps: _Steps, first: dict, z0) -> Problem:
+    """The first recording's problem with the steps its own identification ended with, where
+    that identification's doubling check at its estimate (the joint fit's start) passed: a check
+    made again there would only repeat it."""
+    integ = first["integration"]
+    last = (integ.get("step_doubling") or [None])[-1]
+    if (reads_recorded_encoders(steps.rec) and last is not None and last["at"] == "estimate"
+            and last["substeps"] == integ["substeps_per_sample"] and last["doubling_error"] <= STEP_CHECK_COST):
+        steps.checks.append({**last, "at": "first recording's estimate"})
+        return steps(last["substeps"])
+    return _steps_at(steps, z0, "first recording's estimate")
+
+
 def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
                    init: str | os.PathLike | Params | None = None,
                    preset_name: str = "thesis_tables", model: str = "lagrange",
@@ -147,7 +160,7 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
     z0 = np.log(np.array([first["groups"][group_name(g)]["value"] for g in groups])
                 / group_initial_values(p0, groups))
     steps = [_Steps(rec, p0, groups, model=model, highpass_hz=highpass_hz) for rec in recs]
-    probs = [_steps_at(s, z0, "first recording's estimate") for s in steps]
+    probs = [_first_steps(steps[0], first, z0)] + [_steps_at(s, z0, "first recording's estimate") for s in steps[1:]]
     joint = Joint(probs)
     log(f"joint fit of {', '.join(p.name for p in paths)} from {paths[0].name}'s estimate "
         f"({joint.m} residuals; RK4 steps per sample {', '.join(str(q.n_sub) for q in probs)})")
@@ -173,7 +186,8 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
 
     result = _finish(joint, run, steps, repeats=repeats, seed=seed)
     result["first_recording"] = {k: first[k] for k in (
-        "recording", "converged", "iterations", "identifiable", "starts", "window_start", "wall_time_s")}
+        "recording", "converged", "iterations", "identifiable", "starts", "window_start", "integration",
+        "wall_time_s")}
     result["first_recording"]["fit"] = first["fit"]
     result["warnings"] = [f"{paths[0].name} alone: {w}" for w in first["warnings"]] + result["warnings"] + [
         f"{Path(q.rec.path).name}: {steps_warning(q.n_sub, s.checks[-1]['doubling_error'])}"

@@ -82,6 +82,11 @@ def test_two_recordings_identified_together_determine_more_than_either(two_recor
         assert g["rel_std_pct"] < own, (name, g["rel_std_pct"], own)
     for r in res["recordings"]:
         assert 0.8 < r["fit"]["sigma_hat"] < 1.25, r["fit"]
+    # the first recording's steps are its own identification's, checked at the joint fit's start
+    own = res["first_recording"]["integration"]
+    first = res["recordings"][0]["integration"]
+    assert first["substeps_per_sample"] >= own["substeps_per_sample"]
+    assert {**own["step_doubling"][-1], "at": "first recording's estimate"} == first["step_doubling"][0]
     assert not (tmp / "joint.json.ckpt.npz").exists() and not (tmp / "joint.json.first.ckpt.npz").exists()
 
 
