@@ -265,13 +265,8 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
                damping0=window["damping"] if window else None)
     if stepped:
         # the fit is only as good as its integration at the estimate
-        for _ in range(STEP_CHECK_ROUNDS):
-            if steps.check(prob.n_sub, run["Z"][0], "estimate"):
-                break
-            prob = steps(finer_steps(prob.n_sub, checks[-1]["doubling_error"]))
-            run = _polish(prob, run, max_iter=max_iter, progress=progress, callback=callback)
-        else:
-            steps.check(prob.n_sub, run["Z"][0], "estimate")
+        (prob,), run, _ = refine_at_estimate([steps], [prob], lambda probs: probs[0], run, "estimate",
+                                             max_iter=max_iter, progress=progress, callback=callback)
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start, repeats=repeats, seed=seed)
     result["warnings"] = early + result["warnings"]
     result["integration"] = {"method": "adaptive" if prob.adaptive else "rk4 fixed steps",
@@ -403,6 +398,30 @@ def _polish(prob: Problem, run: dict, *, max_iter: int, progress: bool, callback
     fine["resumed"], fine["resumed_at"] = run["resumed"], run["resumed_at"]
     fine["residual_evaluations"] = run["residual_evaluations"] + fine["residual_evaluations"]
     return fine
+
+
+def refine_at_estimate(steps: Sequence[_Steps], probs: Sequence[Problem], build: Callable, run: dict,
+                       where: str, *, max_iter: int, progress: bool, callback=None) -> tuple[list, dict, object]:
+    """Each recording's integration checked by doubling its steps at ``run``'s estimate (those
+    replayed on their recorded encoders; ``probs[k]`` built by ``steps[k]``); where a check
+    fails, finer steps (:func:`finer_steps`) and the fit continued on ``build(probs)`` with them
+    (:func:`_polish`), at most :data:`STEP_CHECK_ROUNDS` times, the last steps checked once more
+    when the rounds run out. Returns the problems, the run and the last problem built (None
+    when every check passed at once)."""
+    probs, built = list(probs), None
+    for _ in range(STEP_CHECK_ROUNDS):
+        z = run["Z"][0]
+        finer = [q.measured_feedback and not s.check(q.n_sub, z, where) for s, q in zip(steps, probs)]
+        if not any(finer):
+            return probs, run, built
+        probs = [s(finer_steps(q.n_sub, s.checks[-1]["doubling_error"])) if f else q
+                 for s, q, f in zip(steps, probs, finer)]
+        built = build(probs)
+        run = _polish(built, run, max_iter=max_iter, progress=progress, callback=callback)
+    for s, q in zip(steps, probs):
+        if q.measured_feedback:
+            s.check(q.n_sub, run["Z"][0], where)
+    return probs, run, built
 
 
 def final_residuals(prob, run: dict, k: int) -> tuple[np.ndarray, np.ndarray]:

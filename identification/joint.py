@@ -37,8 +37,8 @@ from robotau_jax.models import get_model
 from robotau_jax.params import Params, load_params, preset
 
 from . import solve
-from .identify import (STEP_CHECK_COST, STEP_CHECK_ROUNDS, Problem, _estimated, _polish, _Steps,
-                       drive_levels, final_residuals, finer_steps, fit_warnings, identify, steps_warning)
+from .identify import (STEP_CHECK_COST, Problem, _estimated, _Steps, drive_levels, final_residuals,
+                       fit_warnings, identify, refine_at_estimate, steps_warning)
 from .io import DataError, check_outputs, write_json
 from .parametrization import group_initial_values, group_name, parse_estimate, scale_groups
 from .plots import plot_identification
@@ -169,20 +169,10 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
                     fingerprint=joint.fingerprint(extra=("joint", z0.tolist())),
                     damping0=first["fit"]["lm_damping"])
     # each recording's integration checked again at the joint estimate
-    for _ in range(STEP_CHECK_ROUNDS):
-        z = run["Z"][0]
-        finer = [q.measured_feedback and not s.check(q.n_sub, z, "joint estimate")
-                 for s, q in zip(steps, probs)]
-        if not any(finer):
-            break
-        probs = [s(finer_steps(q.n_sub, s.checks[-1]["doubling_error"])) if f else q
-                 for s, q, f in zip(steps, probs, finer)]
-        joint = Joint(probs)
-        run = _polish(joint, run, max_iter=max_iter, progress=progress, callback=None)
-    else:
-        for s, q in zip(steps, probs):
-            if q.measured_feedback:
-                s.check(q.n_sub, run["Z"][0], "joint estimate")
+    probs, run, refined = refine_at_estimate(steps, probs, Joint, run, "joint estimate",
+                                             max_iter=max_iter, progress=progress)
+    if refined is not None:
+        joint = refined
 
     result = _finish(joint, run, steps, repeats=repeats, seed=seed)
     result["first_recording"] = {k: first[k] for k in (

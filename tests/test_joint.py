@@ -104,3 +104,56 @@ def test_joint_identification_refuses_a_recording_given_twice(two_recordings, ru
                     "--out", str(tmp / "twice.json"))
     assert rc == 2 and "the same data as" in d["error"] and str(copy) in d["error"], d
     assert not (tmp / "twice.json").exists()
+
+
+def test_integration_refined_at_the_estimate_where_a_recordings_check_fails(monkeypatch):
+    """Only the recordings whose doubling check fails get finer steps, the fit is continued on
+    the problem built from all of them, and where the rounds run out the last steps are checked
+    once more; a recording replayed on the model's encoders is not checked."""
+    from dataclasses import dataclass
+
+    from identification import identify as I
+
+    @dataclass(frozen=True)
+    class Prob:
+        n_sub: int
+        measured_feedback: bool = True
+
+    class Steps:
+        def __init__(self, errors, measured=True):
+            self.errors, self.checks, self.measured = list(errors), [], measured
+
+        def check(self, n, z, where):
+            e = self.errors.pop(0)
+            self.checks.append({"substeps": n, "at": where, "doubling_error": e})
+            return e <= I.STEP_CHECK_COST
+
+        def __call__(self, n):
+            return Prob(n, self.measured)
+
+    polished = []
+
+    def polish(built, run, **kw):
+        polished.append(built)
+        return {"Z": run["Z"] + 1.0}
+
+    monkeypatch.setattr(I, "_polish", polish)
+    run = {"Z": np.zeros((1, 2))}
+    ok, bad, free = Steps([0.1, 0.1]), Steps([0.604, 0.14]), Steps([], measured=False)
+    probs, out, built = I.refine_at_estimate([ok, bad, free], [Prob(6), Prob(5), Prob(4, False)], tuple, run,
+                                             "joint estimate", max_iter=10, progress=False)
+    assert [q.n_sub for q in probs] == [6, 6, 4] and built == tuple(probs) and polished == [built]
+    assert [c["substeps"] for c in bad.checks] == [5, 6] and len(ok.checks) == 2 and not free.checks
+    np.testing.assert_array_equal(out["Z"], run["Z"] + 1.0)
+
+    polished.clear()
+    stubborn = Steps([1e3] * (I.STEP_CHECK_ROUNDS + 1))
+    probs, _, built = I.refine_at_estimate([stubborn], [Prob(5)], lambda ps: ps[0], run, "estimate",
+                                           max_iter=10, progress=False)
+    assert len(polished) == I.STEP_CHECK_ROUNDS and len(stubborn.checks) == I.STEP_CHECK_ROUNDS + 1
+    assert built is probs[0] and probs[0].n_sub == 5 * 2 ** I.STEP_CHECK_ROUNDS
+
+    polished.clear()
+    probs, out, built = I.refine_at_estimate([Steps([0.1])], [Prob(5)], lambda ps: ps[0], run, "estimate",
+                                             max_iter=10, progress=False)
+    assert built is None and not polished and out is run
