@@ -16,7 +16,9 @@ identification's estimate, the truth unknown to it, for ``--target`` alone or, w
 its recording has noise seed 400 + k.
 Reported for each identification: the groups within 2 % relative σ and each one's error
 against its truth; the same for both recordings identified together (``robotau identify
-rec1.csv rec2.csv``, :func:`identification.joint.identify_joint`, from the same start); and the
+rec1.csv rec2.csv``, :func:`identification.joint.identify_joint`, from the same start, and
+from the first identification's result, ``--first r1.json``: its time, and its largest change
+from the former in σ); and the
 Cramér–Rao bound at the truth of the first experiment, the second, and the two together (the
 sum of their Fisher matrices: what the joint identification is bounded by). ``--seeds N``: N more recordings of the second experiment
 (noise seeds 600 + i), each identified from the truth: their spread against its bound, the
@@ -82,15 +84,19 @@ def joint_cell(b: dict | None) -> str:
             f"{b['identify_wall_s']:.0f} s")
 
 
+def first_result_cell(b: dict | None) -> str:
+    return "not run" if b is None else f"{b['identify_wall_s']:.0f} s, {b['max_abs_change_sigma']:.2g}σ"
+
+
 def report(paths) -> str:
     """One row per run: each identification's groups within 2 %, the worst error among them
     (in % and in σ) and its time, the groups the second leaves short, and the bound's count at
     the truth for the first, the second and both."""
     rows = ["| truth | second designed for | first: groups within 2 %, identify | second: groups within 2 % "
             "(at the estimate, by the design), identify | worst reported error in the second | short of 2 % "
-            "in the second [%] | both together: groups within 2 %, worst error, identify | by the bound at "
-            "the truth: first, second, both |",
-            "|---:|---|---|---|---|---|---|---|"]
+            "in the second [%] | both together: groups within 2 %, worst error, identify | both from the "
+            "first's result: identify, largest change | by the bound at the truth: first, second, both |",
+            "|---:|---|---|---|---|---|---|---|---|"]
     for path in paths:
         r = json.loads(Path(path).read_text())
         f, s = r["first"], r["second"]
@@ -103,7 +109,7 @@ def report(paths) -> str:
                     f"{f['n_within_2pct']}, {f['identify_wall_s']:.0f} s | {s['n_within_2pct']}"
                     + ("" if at_est is None else f" ({at_est})") + f", {s['identify_wall_s']:.0f} s | "
                     f"{n_pct} {g_pct['error_pct']:+.3g} %, {n_sig} {g_sig['error_sigma']:+.2f}σ | {short} | "
-                    f"{joint_cell(r.get('both'))} | "
+                    f"{joint_cell(r.get('both'))} | {first_result_cell(r.get('both_from_first_result'))} | "
                     f"{b['first']['n_within_2pct']}, "
                     f"{b['second']['n_within_2pct']}, {b['both']['n_within_2pct']} |")
     return "\n".join(rows)
@@ -158,8 +164,20 @@ def main(argv=None) -> int:
     s = res["second"]
     print(f"second: {s['n_within_2pct']}/24 within 2 %, identify {s['identify_wall_s']:.0f} s", flush=True)
 
+    # the sequence as run: the joint fit from the first identification's RESULT.json (first, so
+    # that any compilation it leaves cached favours the identification from scratch after it)
+    t0 = time.perf_counter()
+    rf = identify_joint([csv1, csv2], estimate="unknown", init=start, first=tmp / "r1.json",
+                        out=tmp / "both_first.json", progress=False)
+    wall_first = time.perf_counter() - t0
     t0 = time.perf_counter()
     rj = identify_joint([csv1, csv2], estimate="unknown", init=start, out=tmp / "both.json", progress=False)
+    res["both_from_first_result"] = {
+        "identify_wall_s": wall_first, "joint_iterations": rf["iterations"],
+        "n_within_2pct": E.scored(rf, p_true, names)["n_within_2pct"],
+        # against the identification from scratch: the same minimum from the same estimate
+        "max_abs_change_sigma": max(abs(rf["groups"][n]["value"] - rj["groups"][n]["value"]) / rj["groups"][n]["std"]
+                                    for n in names)}
     res["both"] = {"identify_wall_s": time.perf_counter() - t0, **E.scored(rj, p_true, names),
                    "joint_iterations": rj["iterations"],
                    "recordings": [{"sigma_hat": x["fit"]["sigma_hat"],
@@ -167,6 +185,9 @@ def main(argv=None) -> int:
                                   for x in rj["recordings"]]}
     b = res["both"]
     print(f"both together: {b['n_within_2pct']}/24 within 2 %, identify {b['identify_wall_s']:.0f} s", flush=True)
+    b = res["both_from_first_result"]
+    print(f"both together from the first's result: {b['n_within_2pct']}/24 within 2 %, identify "
+          f"{b['identify_wall_s']:.0f} s, at most {b['max_abs_change_sigma']:.2g}σ from the above", flush=True)
 
     F1, F2 = E.fisher(p_true, opts, d1["experiment"]), E.fisher(p_true, opts, d2["experiment"])
     res["bound_at_truth"] = {"first": bound_row(names, F1), "second": bound_row(names, F2),

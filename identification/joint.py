@@ -11,7 +11,9 @@ are one output-error problem in the same log groups ``z``: the recordings are in
 its Gauss–Newton information is the sum of theirs.
 
 The first recording is identified as by itself (``identify``: its starts, its window start,
-its integration check), which chooses the basin; the others have no starts of their own. All
+its integration check), which chooses the basin; the others have no starts of their own. Where
+that identification has been made already (the one the second experiment was designed at), its
+RESULT.json is the start instead (``robotau identify A.csv B.csv --first RA.json``). All
 recordings are then fitted together from that estimate by Levenberg–Marquardt, each replayed
 with the RK4 steps its own step-doubling check accepts at that estimate (and checked again at
 the joint estimate). For sampled-data controllers that read the recorded encoders the σ is the
@@ -39,7 +41,7 @@ from robotau_jax.params import Params, load_params, preset
 from . import solve
 from .identify import (STEP_CHECK_COST, Problem, _estimated, _Steps, drive_levels, final_residuals,
                        fit_warnings, identify, refine_at_estimate, steps_warning)
-from .io import DataError, check_outputs, write_json
+from .io import DataError, check_outputs, read_json, write_json
 from .parametrization import group_initial_values, group_name, parse_estimate, scale_groups
 from .plots import plot_identification
 from .progress import log
@@ -116,6 +118,38 @@ def _first_steps(steps: _Steps, first: dict, z0) -> Problem:
     return _steps_at(steps, z0, "first recording's estimate")
 
 
+def _first_result(path: str | os.PathLike, rec, groups, *, model: str, highpass_hz) -> dict:
+    """The first recording's own identification, read from its RESULT.json: it must be
+    ``identify``'s result for that recording (same CSV and sidecar), with the same groups, model
+    and high-pass as this identification."""
+    res = read_json(path, "identification result")
+    need = ("recording_fingerprint", "estimated", "groups", "integration", "fit", "warnings", "recording",
+            "converged", "iterations", "identifiable", "starts", "window_start", "wall_time_s")
+    if not isinstance(res, dict) or "recordings" in res or any(k not in res for k in need):
+        raise DataError(f"{path}: not the result of `robotau identify` of one recording")
+    if res["recording_fingerprint"] != rec.fingerprint():
+        raise DataError(f"{path}: the result of {res['recording']}, not of {rec.path} (the first recording "
+                        "given), or that recording or its sidecar has changed since")
+    names = [group_name(g) for g in groups]
+    if res["estimated"] != names:
+        raise DataError(f"{path}: it estimates {', '.join(map(str, res['estimated']))}; this identification "
+                        f"estimates {', '.join(names)} (--estimate)")
+    for key, want, option in (("model", model, "--model"), ("highpass_hz", highpass_hz, "--highpass")):
+        if res.get(key) != want:
+            raise DataError(f"{path}: identified with {key} {res.get(key)}, this identification uses {want} ({option})")
+    try:
+        # the fit's own minimum, where its step check was made (not the bias-corrected value)
+        values = [float(res["groups"][n].get("fitted", res["groups"][n]["value"])) for n in names]
+        fit_ok = res["fit"]["simulation_ok"] is True
+    except (KeyError, TypeError, ValueError, AttributeError):
+        raise DataError(f"{path}: its groups or fit are not an identification result's") from None
+    bad = [n for n, v in zip(names, values) if not (math.isfinite(v) and v > 0)]
+    if bad or not fit_ok:
+        raise DataError(f"{path}: " + (f"group {bad[0]} is not a positive number" if bad
+                                        else "its simulation failed at its estimate"))
+    return {**res, "start_values": values}
+
+
 def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
                    init: str | os.PathLike | Params | None = None,
                    preset_name: str = "thesis_tables", model: str = "lagrange",
@@ -123,10 +157,11 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
                    resume: bool = False, n_starts: int | None = None, spread: float | None = None,
                    seed: int = 0, max_iter: int = solve.DEFAULT_MAX_ITER, highpass_hz: float | None = None,
                    window_s: float | str | None = "auto", repeats: int = N_REPEATS,
-                   progress: bool = True) -> dict:
+                   first: str | os.PathLike | None = None, progress: bool = True) -> dict:
     """Identify ``estimate`` from every recording in ``rec_paths`` together; write RESULT.json
     atomically; return it. The first recording is identified alone first (:func:`identify`
-    with ``n_starts``, ``spread``, ``window_s``); its estimate starts the joint fit. ``plot``
+    with ``n_starts``, ``spread``, ``window_s``), or, with ``first``, read from that RESULT.json
+    of its own identification; its estimate starts the joint fit. ``plot``
     F.png: one figure per recording, F-1.png, F-2.png, … in the order given."""
     t_start = time.perf_counter()
     paths = [Path(p) for p in rec_paths]
@@ -145,20 +180,26 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
                                        for k in range(len(recs))]
     ck = Path(str(out) + ".ckpt.npz") if out is not None else None
     ck_first = Path(str(out) + ".first.ckpt.npz") if out is not None else None
-    inputs = [x for r in recs for x in (r.path, r.sidecar)] + (
-        [init] if isinstance(init, (str, os.PathLike)) else [])
+    inputs = [x for r in recs for x in (r.path, r.sidecar)] + [
+        x for x in (init, first) if isinstance(x, (str, os.PathLike))]
     check_outputs([out, ck, ck_first], inputs, figures=figures)
     p0 = init if isinstance(init, Params) else (
         load_params(init, base=preset_name) if init is not None else preset(preset_name))
     groups = parse_estimate(estimate)
 
-    log(f"joint identification of {len(recs)} recordings: {paths[0].name} first, alone")
-    first = identify(paths[0], estimate=estimate, init=p0, preset_name=preset_name, model=model,
-                     resume=resume, n_starts=n_starts, spread=spread, seed=seed, max_iter=max_iter,
-                     highpass_hz=highpass_hz, window_s=window_s, repeats=0, progress=progress,
-                     checkpoint=ck_first)
-    z0 = np.log(np.array([first["groups"][group_name(g)]["value"] for g in groups])
-                / group_initial_values(p0, groups))
+    first_from = first
+    if first is not None:
+        first = _first_result(first, recs[0], groups, model=model, highpass_hz=highpass_hz)
+        log(f"joint identification of {len(recs)} recordings from {paths[0].name}'s result {first_from}")
+        start = first.pop("start_values")
+    else:
+        log(f"joint identification of {len(recs)} recordings: {paths[0].name} first, alone")
+        first = identify(paths[0], estimate=estimate, init=p0, preset_name=preset_name, model=model,
+                         resume=resume, n_starts=n_starts, spread=spread, seed=seed, max_iter=max_iter,
+                         highpass_hz=highpass_hz, window_s=window_s, repeats=0, progress=progress,
+                         checkpoint=ck_first)
+        start = [first["groups"][group_name(g)]["value"] for g in groups]
+    z0 = np.log(np.array(start) / group_initial_values(p0, groups))
     steps = [_Steps(rec, p0, groups, model=model, highpass_hz=highpass_hz) for rec in recs]
     probs = [_first_steps(steps[0], first, z0)] + [_steps_at(s, z0, "first recording's estimate") for s in steps[1:]]
     joint = Joint(probs)
@@ -178,7 +219,7 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
     result["first_recording"] = {k: first[k] for k in (
         "recording", "converged", "iterations", "identifiable", "starts", "window_start", "integration",
         "wall_time_s")}
-    result["first_recording"]["fit"] = first["fit"]
+    result["first_recording"].update(fit=first["fit"], result=None if first_from is None else str(first_from))
     result["warnings"] = [f"{paths[0].name} alone: {w}" for w in first["warnings"]] + result["warnings"] + [
         f"{Path(q.rec.path).name}: {steps_warning(q.n_sub, s.checks[-1]['doubling_error'])}"
         for s, q in zip(steps, joint.problems) if s.checks and s.checks[-1]["doubling_error"] > STEP_CHECK_COST]

@@ -89,6 +89,57 @@ def test_two_recordings_identified_together_determine_more_than_either(two_recor
     assert {**own["step_doubling"][-1], "at": "first recording's estimate"} == first["step_doubling"][0]
     assert not (tmp / "joint.json.ckpt.npz").exists() and not (tmp / "joint.json.first.ckpt.npz").exists()
 
+    # from the first recording's own result (its repeats' bias correction aside, the same
+    # minimum the joint identification reaches alone): the same joint estimate
+    rc, d = run_cli("identify", *map(str, paths), *common[:4], "--repeats", "16", "--no-progress",
+                    "--first", str(tmp / "alone0.json"), "--out", str(tmp / "joint_first.json"))
+    assert rc == 0, d
+    res2 = json.loads((tmp / "joint_first.json").read_text())
+    assert res2["first_recording"]["result"] == str(tmp / "alone0.json")
+    assert res["first_recording"]["result"] is None
+    assert res2["first_recording"]["starts"] == alone[0]["starts"]
+    for name, g in res["groups"].items():
+        g2 = res2["groups"][name]
+        assert abs(g2["value"] / g["value"] - 1) < 0.05 * g["rel_std_pct"] / 100, (name, g, g2)
+
+
+def test_joint_identification_from_the_first_recordings_result_checks_it_is_that(two_recordings, run_cli,
+                                                                                    tmp_path):
+    """--first must be identify's result for the first recording, with the same groups; the
+    options that only its own identification had are refused beside it."""
+    tmp, paths, _ = two_recordings
+    fp = load_recording(paths[0]).fingerprint()
+    names = [g.replace(" ", "") for g in GROUPS.split(",")]
+    res = {"recording": str(paths[0]), "recording_fingerprint": fp, "estimated": names,
+           "groups": {n: {"value": 1.0, "fitted": 1.0} for n in names}, "model": "lagrange",
+           "highpass_hz": None, "integration": {"substeps_per_sample": 4, "step_doubling": []},
+           "fit": {"simulation_ok": True, "lm_damping": None}, "warnings": [], "converged": True,
+           "iterations": 3, "identifiable": [], "starts": [], "window_start": None, "wall_time_s": 1.0}
+    cases = {
+        "other": ({**res, "recording": str(paths[1]), "recording_fingerprint": load_recording(paths[1]).fingerprint()},
+                  [], f"not of {paths[0]}"),
+        "groups": ({**res, "estimated": names[:2]}, [], "(--estimate)"),
+        "highpass": ({**res, "highpass_hz": 5.0}, [], "(--highpass)"),
+        "negative": ({**res, "groups": {**res["groups"], names[0]: {"value": -1.0}}}, [], "not a positive number"),
+        "guess": ({"KT2v": 1.0}, [], "not the result of `robotau identify` of one recording"),
+        "starts": (res, ["--starts", "2"], "--starts with --first"),
+    }
+    for case, (obj, extra, message) in cases.items():
+        f = tmp_path / f"{case}.json"
+        f.write_text(json.dumps(obj))
+        rc, d = run_cli("identify", *map(str, paths), "--estimate", GROUPS, "--first", str(f), *extra,
+                        "--out", str(tmp_path / "out.json"))
+        assert rc == 2 and message in d["error"], (case, d)
+        if not extra:
+            assert str(f) in d["error"], (case, d)
+        assert not (tmp_path / "out.json").exists()
+    rc, d = run_cli("identify", str(paths[0]), "--estimate", GROUPS, "--first", str(tmp_path / "other.json"),
+                    "--out", str(tmp_path / "out.json"))
+    assert rc == 2 and "only with several recordings" in d["error"], d
+    rc, d = run_cli("identify", *map(str, paths), "--estimate", GROUPS, "--first", str(tmp_path / "other.json"),
+                    "--out", str(tmp_path / "other.json"))
+    assert rc == 2 and json.loads((tmp_path / "other.json").read_text())["recording"] == str(paths[1]), d
+
 
 def test_joint_identification_refuses_a_recording_given_twice(two_recordings, run_cli):
     tmp, paths, _ = two_recordings

@@ -89,6 +89,10 @@ def register(subparsers, parent):
                         "the experiment at the estimate give the bias the quantization inside the "
                         "loop causes (removed) and the σ (default 64; 0: the Gauss-Newton σ and "
                         "the estimate at the minimum)")
+    p.add_argument("--first", default=None, metavar="RESULT.json",
+                   help="several recordings: the first recording's own identification (the RESULT.json "
+                        "of `robotau identify` of it alone), whose estimate starts the joint fit instead "
+                        "of identifying that recording again (--starts, --spread and --window are its)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_identify)
 
@@ -154,6 +158,8 @@ def cmd_identify(args):
         cap["repeats"] = args.repeats
     if len(args.recording) > 1:
         return _identify_joint(args, cap)
+    if args.first is not None:
+        raise CLIError("--first: only with several recordings (it is the first one's own result)")
     res = identify(args.recording[0], estimate=args.estimate, init=args.init, preset_name=args.preset,
                    model=args.model, out=args.out, plot=args.plot, resume=args.resume,
                    n_starts=args.starts, spread=args.spread, seed=args.seed, optimizer=args.optimizer,
@@ -206,16 +212,23 @@ def _identify_joint(args, cap):
     if args.optimizer != "lm":
         raise CLIError("--optimizer optax: several recordings are fitted together by "
                        "Levenberg-Marquardt only")
+    if args.first is not None:
+        given = [o for o, v in (("--starts", args.starts), ("--spread", args.spread), ("--window", args.window))
+                 if v is not None]
+        if given:
+            raise CLIError(f"{', '.join(given)} with --first: the first recording's starts are those of "
+                           f"its identification, {args.first}")
     res = identify_joint(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
                          model=args.model, out=args.out, plot=args.plot, resume=args.resume,
                          n_starts=args.starts, spread=args.spread, seed=args.seed,
                          highpass_hz=args.highpass,
                          window_s="auto" if args.window is None else (args.window or None), **cap,
-                         progress=not (args.no_progress or getattr(args, "json", False)))
+                         first=args.first, progress=not (args.no_progress or getattr(args, "json", False)))
     f = res["first_recording"]
+    alone = f"{f['iterations']} iterations alone" + (f", read from {f['result']}" if f["result"] else "")
     lines = [f"wrote {args.out}: {len(res['recordings'])} recordings identified together, "
              f"converged={res['converged']} after {res['iterations']} iterations from the first's "
-             f"estimate ({f['iterations']} iterations alone), {res['wall_time_s']:.0f} s; cost "
+             f"estimate ({alone}), {res['wall_time_s']:.0f} s; cost "
              f"{res['fit']['cost']:.1f}, sigma_hat {res['fit']['sigma_hat']:.3f}"]
     if res["uncertainty"]["method"] == "simulated repeats":
         lines.append(f"std from {res['uncertainty']['repeats']} simulated repeats of every experiment")
