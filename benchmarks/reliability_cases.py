@@ -362,6 +362,9 @@ def cases() -> list[Case]:
           out="rec2.json"), R, R2, culprit=("rec2.json",)))
     add(C(k, "identify A.csv B.csv --out equal to B", _identify("--json", rec="rec.csv rec2.csv",
           out="rec2.csv"), R, R2, culprit=("rec2.csv",)))
+    add(C(k, "identify A.csv B.csv --out equal to --first", "identify rec.csv rec2.csv --out RA.json "
+          "--first RA.json --max-iter 2 --no-progress --json", R, R2, FILE("RA.json", '{"KT2v": 20000}\n'),
+          culprit=("RA.json",)))
     add(C(k, "identify --out the sidecar, spelt sub/../rec.json",
           _identify("--json", out="sub/../rec.json"), R, DIR("sub"), culprit=("rec.json",)))
     add(C(k, "identify --out a symlink to the sidecar", _identify("--json", out="link.json"), R,
@@ -759,6 +762,14 @@ def cases() -> list[Case]:
           REC("rec2"), culprit=("rec2.csv", "rec.csv"), max_wall=FAST_S))
     add(C(k, "identify A.csv B.csv --optimizer optax", _identify("--optimizer optax --json",
           rec="rec.csv rec2.csv"), R, R2, culprit=("--optimizer",), max_wall=FAST_S))
+    add(C(k, "identify A.csv B.csv --first a parameter file, not a result",
+          "identify rec.csv rec2.csv --out R.json --first G1.json --max-iter 2 --no-progress --json", R, R2,
+          FILE("G1.json", '{"KT2v": 20000}\n'), culprit=("G1.json",), max_wall=FAST_S))
+    add(C(k, "identify A.csv --first (one recording)", _identify("--first G1.json --json"), R,
+          FILE("G1.json", '{"KT2v": 20000}\n'), culprit=("--first",), max_wall=FAST_S))
+    add(C(k, "identify A.csv B.csv --first with --window", _identify("--first G1.json --window 0 --json",
+          rec="rec.csv rec2.csv"), R, R2, FILE("G1.json", '{"KT2v": 20000}\n'), culprit=("--window",),
+          max_wall=FAST_S))
     add(C(k, "sweep --metric bogus", f"{SWEEP} --out W.csv --plot W.png --metric bogus --json",
           culprit=("bogus",), max_wall=FAST_S))
     add(C(k, "sweep --metric bogus without --plot", f"{SWEEP} --out W.csv --metric bogus --json",
@@ -846,7 +857,7 @@ def cases() -> list[Case]:
     add(C(k, "new tune result", "tune --steps 1 --out TU.json --json", expect="ok", modes={"TU.json": None}))
     add(C(k, "new result and a figure per recording, two recordings together",
           _identify("--plot F.png --json", rec="rec.csv rec2.csv"), R, R2, expect="ok",
-          modes={"R.json": None, "F-1.png": None, "F-2.png": None}))
+          modes={"R.json": None, "F.png": None, "F-1.png": None, "F-2.png": None}))
     add(C(k, "new track figure", "track --plot TR.png --json", expect="ok", modes={"TR.png": None}))
     return L
 

@@ -43,12 +43,12 @@ from .identify import (STEP_CHECK_COST, Problem, _estimated, _Steps, drive_level
                        fit_warnings, identify, refine_at_estimate, steps_warning)
 from .io import DataError, check_outputs, read_json, write_json
 from .parametrization import group_initial_values, group_name, parse_estimate, scale_groups
-from .plots import plot_identification
+from .plots import plot_identification, plot_joint_std
 from .progress import log
 from .recording import load_recording
 from .replay import loop_setup, reads_recorded_encoders, substeps
 from .repeats import N_REPEATS, linearised_errors, repeat_residuals
-from .statistics import relative_errors
+from .statistics import covariance, relative_errors
 
 
 class Joint:
@@ -161,8 +161,9 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
     """Identify ``estimate`` from every recording in ``rec_paths`` together; write RESULT.json
     atomically; return it. The first recording is identified alone first (:func:`identify`
     with ``n_starts``, ``spread``, ``window_s``), or, with ``first``, read from that RESULT.json
-    of its own identification; its estimate starts the joint fit. ``plot``
-    F.png: one figure per recording, F-1.png, F-2.png, … in the order given."""
+    of its own identification; its estimate starts the joint fit. ``plot`` F.png: every
+    group's relative std from each recording alone and from all together, and one figure of
+    the fit per recording, F-1.png, F-2.png, … in the order given."""
     t_start = time.perf_counter()
     paths = [Path(p) for p in rec_paths]
     if len(paths) < 2:
@@ -182,7 +183,7 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
     ck_first = Path(str(out) + ".first.ckpt.npz") if out is not None else None
     inputs = [x for r in recs for x in (r.path, r.sidecar)] + [
         x for x in (init, first) if isinstance(x, (str, os.PathLike))]
-    check_outputs([out, ck, ck_first], inputs, figures=figures)
+    check_outputs([out, ck, ck_first], inputs, figures=figures + ([] if plot is None else [plot]))
     p0 = init if isinstance(init, Params) else (
         load_params(init, base=preset_name) if init is not None else preset(preset_name))
     groups = parse_estimate(estimate)
@@ -231,6 +232,14 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
         sim = q.meas + r.reshape(q.meas.shape) * q.sigma
         plot_identification(f, q.rec.t, q.signals, q.meas, sim, run, result, q.g0,
                             title=f"joint identification: {Path(q.rec.path).name}")
+    if plot is not None:
+        g = result["groups"]
+        gn = "gauss_newton_rel_std_pct" if result["uncertainty"]["method"] == "simulated repeats" else "rel_std_pct"
+        plot_joint_std(plot, result["estimated"],
+                       {Path(x["recording"]).name + " alone": [_inf(x["rel_std_pct_alone"][n]) for n in result["estimated"]]
+                        for x in result["recordings"]},
+                       [_inf(g[n][gn]) for n in result["estimated"]],
+                       [_inf(g[n]["rel_std_pct"]) for n in result["estimated"]] if gn != "rel_std_pct" else None)
     if out is not None:
         write_json(out, result)
         for c in (ck, ck_first):
@@ -251,7 +260,7 @@ def _finish(joint: Joint, run: dict, steps: list[_Steps], *, repeats: int, seed:
 
     estimates, st = _estimated(joint, z, J, r, repeat if repeats and joint.measured_feedback and ok else None)
     recordings, warnings = [], []
-    for q, rq, s in zip(joint.problems, joint.split(r), steps):
+    for q, rq, Jq, s in zip(joint.problems, joint.split(r), joint.split(J), steps):
         sim = q.meas + rq.reshape(q.meas.shape) * q.sigma
         per_signal = np.sqrt(np.mean(rq.reshape(-1, len(q.signals)) ** 2, axis=0))
         per_drive = drive_levels(q.groups, list(q.signals), rq)
@@ -263,6 +272,8 @@ def _finish(joint: Joint, run: dict, steps: list[_Steps], *, repeats: int, seed:
             "recording": str(q.rec.path), "recording_fingerprint": q.rec.fingerprint(),
             "controller_reads": "recorded encoders" if q.measured_feedback else "model encoders",
             "signals": list(q.signals), "n_residuals": q.m,
+            # what this recording alone determines at the joint estimate
+            "rel_std_pct_alone": {n: _pct(e) for n, e in zip(q.names, covariance(Jq, rq)["std"])},
             "fit": {"rel_err_pct": relative_errors(sim, q.meas, q.signals),
                     "cost": float(0.5 * rq @ rq), "sigma_hat": sigma_hat,
                     "sigma_hat_per_signal": {c: float(v) for c, v in zip(q.signals, per_signal)},
@@ -285,6 +296,14 @@ def _finish(joint: Joint, run: dict, steps: list[_Steps], *, repeats: int, seed:
         "resumed_from_iteration": int(run["resumed_at"]) if run["resumed"] else None,
         "optimizer_wall_time_s": float(run["elapsed"]),
     }
+
+
+def _pct(rel: float) -> float | None:
+    return float(100 * rel) if math.isfinite(rel) else None
+
+
+def _inf(x: float | None) -> float:
+    return math.inf if x is None else x
 
 
 __all__ = ["Joint", "identify_joint"]

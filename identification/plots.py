@@ -127,6 +127,36 @@ def plot_identification(path, t, signals, meas, sim, run: dict, result: dict, g0
     plot_signals(path, t, signals, meas, sim, title=title, extra=extra)
 
 
+def plot_joint_std(path, names, alone: dict, together, reported=None) -> None:
+    """Several recordings identified together: every group's relative std from each recording
+    alone and from all of them (Gauss–Newton, at the joint estimate), and the std reported
+    (from simulated repeats, where they were made), against the 2 % line."""
+    plt = pyplot()
+    x = np.arange(len(names))
+    cap = 1e4
+    bars = list(alone.items()) + [("together", together)]
+    w = 0.8 / len(bars)
+    fig, ax = plt.subplots(figsize=(12, 5))
+    for k, (label, std) in enumerate(bars):
+        ax.bar(x - 0.4 + w * (k + 0.5), np.minimum(np.asarray(std, float), cap), w, label=label)
+    if reported is not None:
+        ax.plot(x + 0.4 - w / 2, np.minimum(np.asarray(reported, float), cap), "k_", ms=9, mew=2,
+                ls="none", label="together, reported (simulated repeats)")
+    ax.axhline(2.0, color="r", lw=0.8, label="2 %")
+    ax.set_yscale("log")
+    ax.set_xticks(x)
+    ax.set_xticklabels(names, rotation=90, fontsize=7)
+    ax.set(ylabel="relative std [%]",
+           title="what each recording determines alone and all together (bars: Gauss–Newton at the "
+                 "joint estimate, capped at 1e4 %)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    try:
+        atomic_savefig(fig, path)
+    finally:
+        plt.close(fig)
+
+
 def plot_simulation(path, cols, title):
     """Link positions and voltages of ``robotau simulate``."""
     plt = pyplot()

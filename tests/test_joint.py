@@ -74,7 +74,12 @@ def test_two_recordings_identified_together_determine_more_than_either(two_recor
     res = json.loads((tmp / "joint.json").read_text())
     assert [r["recording"] for r in res["recordings"]] == [str(x) for x in paths]
     assert res["uncertainty"]["method"] == "simulated repeats"
-    assert (tmp / "joint-1.png").exists() and (tmp / "joint-2.png").exists()
+    assert (tmp / "joint-1.png").exists() and (tmp / "joint-2.png").exists() and (tmp / "joint.png").exists()
+    # each recording's own share of the information, at the joint estimate: together at least
+    # as tight as either alone
+    for name, g in res["groups"].items():
+        alone_gn = [r["rel_std_pct_alone"][name] for r in res["recordings"]]
+        assert g["gauss_newton_rel_std_pct"] < 1.02 * min(alone_gn), (name, g, alone_gn)
     for name, g in res["groups"].items():
         true = sum(TRUE[n] for n in g["members"])
         assert abs(g["value"] / true - 1) < 3 * g["rel_std_pct"] / 100, (name, g, true)

@@ -58,7 +58,10 @@ def register(subparsers, parent):
     p.add_argument("--init", default=None, help="initial guess, JSON {name: value} (default: --preset)")
     p.add_argument("--preset", default="thesis_tables")
     p.add_argument("--out", required=True, help="RESULT.json (written atomically)")
-    p.add_argument("--plot", default=None, help="FIG.png: measured vs simulated, residuals, convergence, correlation")
+    p.add_argument("--plot", default=None,
+                   help="FIG.png: measured vs simulated, residuals, convergence, correlation; with several "
+                        "recordings FIG.png compares every group's std from each recording alone and from "
+                        "all together, and FIG-1.png, FIG-2.png, ... are each recording's fit")
     p.add_argument("--resume", action="store_true", help="continue from RESULT.json.ckpt.npz")
     p.add_argument("--starts", type=O.count, default=None,
                    help="multi-start: starts perturbed from the guess (default 4; 8 with a window start)")
@@ -234,8 +237,10 @@ def _identify_joint(args, cap):
         lines.append(f"std from {res['uncertainty']['repeats']} simulated repeats of every experiment")
     lines += _groups_lines(res)
     for r in res["recordings"]:
+        alone = sum(v is not None and v <= 2.0 for v in r["rel_std_pct_alone"].values())
         lines.append(f"{r['recording']}: sigma_hat {r['fit']['sigma_hat']:.3f}, {r['integration']['substeps_per_sample']} "
-                     "RK4 steps per sample; relative error %: "
+                     f"RK4 steps per sample; alone {alone} of {len(r['rel_std_pct_alone'])} groups within 2 % "
+                     "(Gauss-Newton at the joint estimate); relative error %: "
                      + ", ".join(f"{k} {v:.3g}" for k, v in r["fit"]["rel_err_pct"].items()))
     lines.append(f"{f['recording']} alone: {len(f['identifiable'])} groups identifiable")
     lines += [f"warning: {w}" for w in res["warnings"]]
