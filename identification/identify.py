@@ -265,7 +265,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
                damping0=window["damping"] if window else None)
     if stepped:
         # the fit is only as good as its integration at the estimate
-        (prob,), run, _ = refine_at_estimate([steps], [prob], lambda probs: probs[0], run, "estimate",
+        (prob,), run, _ = refine_at_estimate([steps], [prob], lambda probs: probs[0], run, AT_ESTIMATE,
                                              max_iter=max_iter, progress=progress, callback=callback)
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start, repeats=repeats, seed=seed)
     result["warnings"] = early + result["warnings"]
@@ -440,6 +440,10 @@ def best_fit(prob: Problem, run: dict, k: int):
     r, J = final_residuals(prob, run, k)
     sim = prob.meas + r.reshape(prob.meas.shape) * prob.sigma
     return sim, r, J
+
+
+# the label of identify's last step check, at its estimate (where a joint fit from it starts)
+AT_ESTIMATE = "estimate"
 
 
 def steps_warning(n_sub: int, err: float) -> str:

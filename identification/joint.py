@@ -39,7 +39,7 @@ from robotau_jax.models import get_model
 from robotau_jax.params import Params, load_params, preset
 
 from . import solve
-from .identify import (STEP_CHECK_COST, Problem, _estimated, _Steps, drive_levels, final_residuals,
+from .identify import (AT_ESTIMATE, STEP_CHECK_COST, Problem, _estimated, _Steps, drive_levels, final_residuals,
                        fit_warnings, identify, refine_at_estimate, steps_warning)
 from .io import DataError, check_outputs, read_json, write_json
 from .parametrization import group_initial_values, group_name, parse_estimate, scale_groups
@@ -111,7 +111,7 @@ def _first_steps(steps: _Steps, first: dict, z0) -> Problem:
     made again there would only repeat it."""
     integ = first["integration"]
     last = (integ.get("step_doubling") or [None])[-1]
-    if (reads_recorded_encoders(steps.rec) and last is not None and last["at"] == "estimate"
+    if (reads_recorded_encoders(steps.rec) and last is not None and last["at"] == AT_ESTIMATE
             and last["substeps"] == integ["substeps_per_sample"] and last["doubling_error"] <= STEP_CHECK_COST):
         steps.checks.append({**last, "at": "first recording's estimate"})
         return steps(last["substeps"])

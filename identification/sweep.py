@@ -126,7 +126,9 @@ def grid(specs: Sequence[ParamSpec], log: bool = False) -> dict[str, np.ndarray]
         axes.append(np.geomspace(s.lo, s.hi, s.n) if log else np.linspace(s.lo, s.hi, s.n))
     size = math.prod(s.n for s in specs)
     if size > MAX_MEMBERS:
-        raise ValueError(f"the grid has {size:.3g} parameter sets; at most {MAX_MEMBERS:.0e} in one sweep")
+        sizes = " × ".join(f"{sp.name} {sp.n}" for sp in specs)
+        raise ValueError(f"the grid ({sizes}) has {size:.3g} parameter sets; at most {MAX_MEMBERS:.0e} "
+                         "in one sweep")
     mesh = np.meshgrid(*axes, indexing="ij")
     return {s.name: m.ravel() for s, m in zip(specs, mesh)}
 

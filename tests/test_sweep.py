@@ -200,3 +200,10 @@ def test_two_processes_over_loopback_equal_one(tmp_path):
     ref = np.genfromtxt(tmp_path / "one.csv", delimiter=",", names=True)
     for name in ref.dtype.names:
         np.testing.assert_allclose(two[name], ref[name], rtol=1e-10, atol=1e-14, err_msg=name)
+
+
+def test_a_grid_too_large_to_evaluate_is_refused_naming_its_parameters():
+    specs = [S.parse_param("KT2v=1e4:2e4:100000"), S.parse_param("KT1h=1e4:2e4:100")]
+    with pytest.raises(ValueError, match=r"KT2v 100000 × KT1h 100\) has 1e\+07 parameter sets"):
+        S.grid(specs)
+    assert S.batch_size(S.grid([S.parse_param("KT2v=1e4:2e4:3")])) == 3

@@ -210,6 +210,7 @@ def _groups_lines(res) -> list[str]:
 
 
 def _identify_joint(args, cap):
+    from identification.experiment import TARGET_REL_STD
     from identification.joint import identify_joint
 
     if args.optimizer != "lm":
@@ -237,7 +238,7 @@ def _identify_joint(args, cap):
         lines.append(f"std from {res['uncertainty']['repeats']} simulated repeats of every experiment")
     lines += _groups_lines(res)
     for r in res["recordings"]:
-        alone = sum(v is not None and v <= 2.0 for v in r["rel_std_pct_alone"].values())
+        alone = sum(v is not None and v <= 100 * TARGET_REL_STD for v in r["rel_std_pct_alone"].values())
         lines.append(f"{r['recording']}: sigma_hat {r['fit']['sigma_hat']:.3f}, {r['integration']['substeps_per_sample']} "
                      f"RK4 steps per sample; alone {alone} of {len(r['rel_std_pct_alone'])} groups within 2 % "
                      "(Gauss-Newton at the joint estimate); relative error %: "
