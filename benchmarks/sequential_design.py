@@ -172,13 +172,14 @@ def main(argv=None) -> int:
     wall_first = time.perf_counter() - t0
     t0 = time.perf_counter()
     rj = identify_joint([csv1, csv2], estimate="unknown", init=start, out=tmp / "both.json", progress=False)
+    wall_scratch = time.perf_counter() - t0
     res["both_from_first_result"] = {
         "identify_wall_s": wall_first, "joint_iterations": rf["iterations"],
         "n_within_2pct": E.scored(rf, p_true, names)["n_within_2pct"],
         # against the identification from scratch: the same minimum from the same estimate
         "max_abs_change_sigma": max(abs(rf["groups"][n]["value"] - rj["groups"][n]["value"]) / rj["groups"][n]["std"]
                                     for n in names)}
-    res["both"] = {"identify_wall_s": time.perf_counter() - t0, **E.scored(rj, p_true, names),
+    res["both"] = {"identify_wall_s": wall_scratch, **E.scored(rj, p_true, names),
                    "joint_iterations": rj["iterations"],
                    "recordings": [{"sigma_hat": x["fit"]["sigma_hat"],
                                    "substeps_per_sample": x["integration"]["substeps_per_sample"]}
