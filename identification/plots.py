@@ -132,24 +132,12 @@ def plot_joint_std(path, names, alone: dict, together, reported=None) -> None:
     alone and from all of them (Gauss–Newton, at the joint estimate), and the std reported
     (from simulated repeats, where they were made), against the 2 % line."""
     plt = pyplot()
-    x = np.arange(len(names))
-    cap = 1e4
-    bars = list(alone.items()) + [("together", together)]
-    w = 0.8 / len(bars)
     fig, ax = plt.subplots(figsize=(12, 5))
-    for k, (label, std) in enumerate(bars):
-        ax.bar(x - 0.4 + w * (k + 0.5), np.minimum(np.asarray(std, float), cap), w, label=label)
-    if reported is not None:
-        ax.plot(x + 0.4 - w / 2, np.minimum(np.asarray(reported, float), cap), "k_", ms=9, mew=2,
-                ls="none", label="together, reported (simulated repeats)")
-    ax.axhline(2.0, color="r", lw=0.8, label="2 %")
-    ax.set_yscale("log")
-    ax.set_xticks(x)
-    ax.set_xticklabels(names, rotation=90, fontsize=7)
+    _std_bars(ax, names, {**alone, "together": together},
+              None if reported is None else ("together, reported (simulated repeats)", reported))
     ax.set(ylabel="relative std [%]",
            title="what each recording determines alone and all together (bars: Gauss–Newton at the "
                  "joint estimate, capped at 1e4 %)")
-    ax.legend(fontsize=8)
     fig.tight_layout()
     try:
         atomic_savefig(fig, path)
@@ -283,6 +271,23 @@ def plot_figure22(f: dict, path) -> None:
 
 
 
+def _std_bars(ax, names, bars: dict, marker: tuple | None = None, cap: float = 1e4) -> None:
+    """Relative std [%] per group: one bar per entry of ``bars`` side by side, ``marker``
+    (label, values) on the last bar, the 2 % line; log scale, values capped at ``cap``."""
+    x = np.arange(len(names))
+    w = 0.8 / len(bars)
+    for k, (label, std) in enumerate(bars.items()):
+        ax.bar(x - 0.4 + w * (k + 0.5), np.minimum(np.asarray(std, float), cap), w, label=label)
+    if marker is not None:
+        ax.plot(x + 0.4 - w / 2, np.minimum(np.asarray(marker[1], float), cap), "k_", ms=9, mew=2,
+                ls="none", label=marker[0])
+    ax.axhline(2.0, color="r", lw=0.8, label="2 %")
+    ax.set_yscale("log")
+    ax.set_xticks(x)
+    ax.set_xticklabels(names, rotation=90, fontsize=7)
+    ax.legend(fontsize=8)
+
+
 def plot_experiment(path, res: dict) -> None:
     """``robotau design``: one period of the reference and the added voltage, the spectrum of the
     applied voltage against the closed loop's modes, and the Cramér–Rao relative std of every
@@ -317,22 +322,11 @@ def plot_experiment(path, res: dict) -> None:
     ax[1, 0].set(xlabel="frequency [Hz] (dotted: closed-loop modes)", ylabel="V",
                  title="spectrum of the applied voltage")
     ax[1, 0].legend(fontsize=8)
-    names = res["names"]
-    x = np.arange(len(names))
-    cap = 1e4
-    before = np.minimum(100 * np.asarray(res["before"]), cap)
-    after = np.minimum(100 * np.asarray(res["after"]), cap)
-    ax[1, 1].bar(x - 0.2, before, 0.4, label="before (starting excitation)")
-    ax[1, 1].bar(x + 0.2, after, 0.4, label="after (designed)")
-    if res.get("after_repeats") is not None:
-        ax[1, 1].plot(x + 0.2, np.minimum(100 * np.asarray(res["after_repeats"]), cap), "k_", ms=9,
-                      mew=2, ls="none", label="after, simulated repeats")
-    ax[1, 1].axhline(2.0, color="r", lw=0.8, label="2 %")
-    ax[1, 1].set_yscale("log")
-    ax[1, 1].set_xticks(x)
-    ax[1, 1].set_xticklabels(names, rotation=90, fontsize=7)
+    rep = res.get("after_repeats")
+    _std_bars(ax[1, 1], res["names"], {"before (starting excitation)": 100 * np.asarray(res["before"]),
+                                       "after (designed)": 100 * np.asarray(res["after"])},
+              None if rep is None else ("after, simulated repeats", 100 * np.asarray(rep)))
     ax[1, 1].set(ylabel="relative std [%] (bars: Cramér–Rao)", title="predicted std per group")
-    ax[1, 1].legend(fontsize=8)
     fig.suptitle(f"designed experiment: {t[-1]:g} s at {fs:g} Hz")
     fig.tight_layout()
     try:
