@@ -39,8 +39,8 @@ from robotau_jax.models import get_model
 from robotau_jax.params import Params, load_params, preset
 
 from . import solve
-from .identify import (AT_ESTIMATE, STEP_CHECK_COST, Problem, _estimated, _Steps, drive_levels, final_residuals,
-                       fit_warnings, identify, refine_at_estimate, steps_warning)
+from .identify import (AT_ESTIMATE, STEP_CHECK_COST, Problem, _estimated, _f, _Steps, drive_levels,
+                       final_residuals, fit_warnings, identify, refine_at_estimate, steps_warning)
 from .io import DataError, check_outputs, read_json, write_json
 from .parametrization import group_initial_values, group_name, parse_estimate, scale_groups
 from .plots import plot_identification, plot_joint_std
@@ -118,10 +118,10 @@ def _first_steps(steps: _Steps, first: dict, z0) -> Problem:
     return _steps_at(steps, z0, "first recording's estimate")
 
 
-def _first_result(path: str | os.PathLike, rec, groups, *, model: str, highpass_hz) -> dict:
-    """The first recording's own identification, read from its RESULT.json: it must be
-    ``identify``'s result for that recording (same CSV and sidecar), with the same groups, model
-    and high-pass as this identification."""
+def _first_result(path: str | os.PathLike, rec, groups, *, model: str, highpass_hz) -> tuple[dict, list[float]]:
+    """The first recording's own identification, read from its RESULT.json, and its fit's group
+    values: it must be ``identify``'s result for that recording (same CSV and sidecar), with the
+    same groups, model and high-pass as this identification."""
     res = read_json(path, "identification result")
     need = ("recording_fingerprint", "estimated", "groups", "integration", "fit", "warnings", "recording",
             "converged", "iterations", "identifiable", "starts", "window_start", "wall_time_s")
@@ -147,7 +147,7 @@ def _first_result(path: str | os.PathLike, rec, groups, *, model: str, highpass_
     if bad or not fit_ok:
         raise DataError(f"{path}: " + (f"group {bad[0]} is not a positive number" if bad
                                         else "its simulation failed at its estimate"))
-    return {**res, "start_values": values}
+    return res, values
 
 
 def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
@@ -168,6 +168,12 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
     paths = [Path(p) for p in rec_paths]
     if len(paths) < 2:
         raise ValueError("identify_joint: give at least two recordings (one is identify's)")
+    if first is not None:
+        given = [o for o, v in (("--starts", n_starts is not None), ("--spread", spread is not None),
+                                ("--window", window_s != "auto")) if v]
+        if given:
+            raise ValueError(f"{', '.join(given)} with --first: the first recording's starts are those of "
+                             f"its identification, {first}")
     recs = [load_recording(p) for p in paths]
     data = [hashlib.sha256(Path(r.path).read_bytes()).digest() for r in recs]
     for k, rec in enumerate(recs):
@@ -190,9 +196,8 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
 
     first_from = first
     if first is not None:
-        first = _first_result(first, recs[0], groups, model=model, highpass_hz=highpass_hz)
+        first, start = _first_result(first, recs[0], groups, model=model, highpass_hz=highpass_hz)
         log(f"joint identification of {len(recs)} recordings from {paths[0].name}'s result {first_from}")
-        start = first.pop("start_values")
     else:
         log(f"joint identification of {len(recs)} recordings: {paths[0].name} first, alone")
         first = identify(paths[0], estimate=estimate, init=p0, preset_name=preset_name, model=model,
@@ -273,7 +278,7 @@ def _finish(joint: Joint, run: dict, steps: list[_Steps], *, repeats: int, seed:
             "controller_reads": "recorded encoders" if q.measured_feedback else "model encoders",
             "signals": list(q.signals), "n_residuals": q.m,
             # what this recording alone determines at the joint estimate
-            "rel_std_pct_alone": {n: _pct(e) for n, e in zip(q.names, covariance(Jq, rq)["std"])},
+            "rel_std_pct_alone": {n: _f(100 * e) for n, e in zip(q.names, covariance(Jq, rq)["std"])},
             "fit": {"rel_err_pct": relative_errors(sim, q.meas, q.signals),
                     "cost": float(0.5 * rq @ rq), "sigma_hat": sigma_hat,
                     "sigma_hat_per_signal": {c: float(v) for c, v in zip(q.signals, per_signal)},
@@ -296,10 +301,6 @@ def _finish(joint: Joint, run: dict, steps: list[_Steps], *, repeats: int, seed:
         "resumed_from_iteration": int(run["resumed_at"]) if run["resumed"] else None,
         "optimizer_wall_time_s": float(run["elapsed"]),
     }
-
-
-def _pct(rel: float) -> float | None:
-    return float(100 * rel) if math.isfinite(rel) else None
 
 
 def _inf(x: float | None) -> float:

@@ -216,12 +216,6 @@ def _identify_joint(args, cap):
     if args.optimizer != "lm":
         raise CLIError("--optimizer optax: several recordings are fitted together by "
                        "Levenberg-Marquardt only")
-    if args.first is not None:
-        given = [o for o, v in (("--starts", args.starts), ("--spread", args.spread), ("--window", args.window))
-                 if v is not None]
-        if given:
-            raise CLIError(f"{', '.join(given)} with --first: the first recording's starts are those of "
-                           f"its identification, {args.first}")
     res = identify_joint(args.recording, estimate=args.estimate, init=args.init, preset_name=args.preset,
                          model=args.model, out=args.out, plot=args.plot, resume=args.resume,
                          n_starts=args.starts, spread=args.spread, seed=args.seed,
