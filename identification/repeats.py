@@ -14,7 +14,8 @@ groups the quantization error moves most (measured in docs/experiment_design.md)
 repeats of the recorded experiment (the drive's discrete loop of
 :func:`~identification.replay.closed_loop_fixed` at p̂, on encoders quantized to the sidecar's
 resolutions with their zeros drawn uniformly within a count; the voltages logged with the
-ADC's noise), each replayed on its own encoders exactly as the recording is, and the
+ADC's noise), each replayed on its own encoders exactly as the recording is (which gives the
+repeat's own outputs back: :func:`repeat_residuals`), and the
 linearised estimate error of each,
 
     δ_s = −J⁺ r_s,        J = ∂r/∂z at the estimate,
@@ -28,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -70,13 +72,16 @@ def linearised_errors(residuals: list[np.ndarray], J: np.ndarray) -> dict:
     return {"bias": d.mean(axis=0), "cov": np.cov(d, rowvar=False), "n": int(d.shape[0])}
 
 
-def repeat_residuals(prob, z: np.ndarray, *, n: int = N_REPEATS, seed: int = 0) -> np.ndarray:
-    """The noise-scaled residuals ``(n, m)`` of ``prob``'s model at ``z`` against ``n`` simulated
-    repeats of its experiment at ``z`` (each replayed on its own quantized encoders)."""
+def repeat_run(prob) -> Callable:
+    """One repeat of ``prob``'s experiment (an :class:`identification.identify.Problem`
+    replayed on its recorded encoders): ``run(p, offsets, key) -> (y, meas, ok)``, the drive's
+    discrete loop at ``p`` on encoders quantized to the resolutions the residuals' σ = q/√12
+    state, each encoder's zero at ``offsets`` (6,: motor then link encoders, in counts) within
+    a count; ``y`` (n, 9) its outputs, ``meas`` (n, 9) what its sensors record (the encoders'
+    readings, the voltages with the ADC's noise drawn from ``key``)."""
     if not prob.measured_feedback:
         raise ValueError("simulated_repeats: only a replay on the recorded encoders (a sampled-data "
                          "controller that runs once per sample) has its quantization inside the loop")
-    # the resolutions the residuals' σ = q/√12 state (the sidecar's, or the defaults)
     q = {c: s * math.sqrt(12.0) for c, s in zip(prob.signals, prob.sigma) if c not in U_COLS}
     qm = jnp.asarray([q[c] for c in MOTOR_COLS])
     links = [c for c in LINK_COLS if c in prob.signals]
@@ -85,25 +90,39 @@ def repeat_residuals(prob, z: np.ndarray, *, n: int = N_REPEATS, seed: int = 0) 
     ui = jnp.asarray([6 + U_COLS.index(c) for c in U_COLS if c in prob.signals], dtype=int)
     su = jnp.asarray([s for c, s in zip(prob.signals, prob.sigma) if c in U_COLS])
     free = dataclasses.replace(prob.setup, measured=None)
-    p = prob.params(jnp.asarray(z))
 
-    @jax.jit
-    @functools.partial(jax.vmap, in_axes=(None, None, 0, 0))
-    def residual(p, free, offsets, key):
+    def run(p, offsets, key):
         offm, offl = offsets[:3] * qm, offsets[3:3 + len(links)] * ql
         y, ok = closed_loop_fixed(prob.model, p, free, n_sub=prob.n_sub, quantum=(qm, offm))
         meas = y.at[:, :3].set(encoder_reading(y[:, :3], qm, offm))
         meas = meas.at[:, li].set(encoder_reading(y[:, li], ql, offl))
         meas = meas.at[:, ui].add(su * jax.random.normal(key, (y.shape[0], ui.shape[0])))
-        replay = dataclasses.replace(free, measured=meas[:, :3])
-        y_r, ok_r = closed_loop_fixed(prob.model, p, replay, n_sub=prob.n_sub)
-        return prob.weighted(y_r, meas[:, prob.idx]), ok & ok_r
+        return y, meas, ok
+    return run
+
+
+def repeat_residuals(prob, z: np.ndarray, *, n: int = N_REPEATS, seed: int = 0) -> np.ndarray:
+    """The noise-scaled residuals ``(n, m)`` of ``prob``'s model at ``z`` against ``n`` simulated
+    repeats of its experiment at ``z`` (:func:`repeat_run`), each as its replay on its own
+    quantized encoders gives them.
+
+    That replay is the repeat's own run: its controller reads the readings the repeat's
+    controller read, so the same parameters and steps drive the same arm, and its outputs are
+    the repeat's ``y`` (to rounding: 1e-7 σ on a 30 s, 1 kHz recording). So the residuals are
+    ``y`` against what the sensors recorded, without a second simulation."""
+    run = repeat_run(prob)
+    p = prob.params(jnp.asarray(z))
+
+    @jax.jit
+    @functools.partial(jax.vmap, in_axes=(None, 0, 0))
+    def residual(p, offsets, key):
+        y, meas, ok = run(p, offsets, key)
+        return prob.weighted(y, meas[:, prob.idx]), ok
 
     m = -(-n // BATCH) * BATCH
     offsets = jnp.asarray(np.random.default_rng([seed, 11]).uniform(size=(m, 6)))
     keys = jax.random.split(jax.random.PRNGKey(seed), m)
-    out = run_all(lambda s: residual(p, free, offsets[s:s + BATCH], keys[s:s + BATCH]),
-                  range(0, m, BATCH))
+    out = run_all(lambda s: residual(p, offsets[s:s + BATCH], keys[s:s + BATCH]), range(0, m, BATCH))
     if not all(bool(np.all(ok)) for _, ok in out):
         raise RuntimeError("simulated repeats: the closed loop fails at the estimate")
     return np.concatenate([np.asarray(r) for r, _ in out])[:n]

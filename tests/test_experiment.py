@@ -344,6 +344,43 @@ def test_simulated_repeats_scatter_like_recordings_of_the_same_experiment(tmp_pa
         simulated_repeats(Problem(recs[0], p, groups, measured_feedback=False), np.zeros(3), J)
 
 
+def test_a_repeats_residuals_are_those_of_its_replay_on_its_own_encoders(tmp_path):
+    """The simulated repeats take a repeat's residuals from its own run: replaying it on the
+    readings its controller read, as identify replays a recording, drives the same arm."""
+    import dataclasses
+
+    from identification.experiment import Experiment
+    from identification.recording import save_recording
+    from identification.repeats import repeat_residuals, repeat_run
+    from identification.replay import closed_loop_fixed
+    from identification.synthesis import FourierTrajectory, RecordOptions, synthesize
+    from robotau_jax.params import load_params
+
+    p = load_params(TRUTH)
+    traj = FourierTrajectory.random(np.random.default_rng(4), 1.0, 3, (0.3, 0.05, 0.05))
+    ro = RecordOptions(duration=1.0, sample_rate=1000.0, controller_period=1e-3,
+                       excitation=Experiment(traj), motor_counts_per_rev=1024)
+    cols, meta = synthesize(p, seed=0, opts=ro)
+    save_recording(tmp_path / "rec.csv", cols, meta)
+    prob = Problem(load_recording(tmp_path / "rec.csv"), p, [("KT2v",), ("KT1h",), ("Jmv", "Jp1v")])
+    z = np.array([0.1, -0.2, 0.05])
+    r = repeat_residuals(prob, z, n=3, seed=5)
+    # the same offsets and keys as repeat_residuals draws them
+    offsets = np.random.default_rng([5, 11]).uniform(size=(8, 6))
+    keys = jax.random.split(jax.random.PRNGKey(5), 8)
+    pz = prob.params(jnp.asarray(z))
+    for k in range(3):
+        y, meas, ok = repeat_run(prob)(pz, jnp.asarray(offsets[k]), keys[k])
+        assert bool(ok)
+        # the quantization inside the loop: the motor readings are off the exact angles
+        assert float(jnp.max(jnp.abs(meas[:, :3] - y[:, :3]))) > 0
+        y_r, ok_r = closed_loop_fixed(prob.model, pz, dataclasses.replace(prob.setup, measured=meas[:, :3]),
+                                      n_sub=prob.n_sub)
+        replayed = np.asarray(prob.weighted(y_r, meas[:, prob.idx]))
+        assert bool(ok_r) and np.max(np.abs(replayed - r[k])) < 1e-6, np.max(np.abs(replayed - r[k]))
+        assert np.sqrt(np.mean(replayed ** 2)) > 0.5          # the sensors' noise, not zero
+
+
 def test_a_drifting_reference_moves_each_period_along_by_its_drift():
     """The drift adds d·t to the reference and d to its speed, so each period starts d·period
     further along; :func:`quantization_drift` is one motor count over the experiment."""
