@@ -3,7 +3,7 @@ experiment designed at that identification's result for a group it leaves short 
 (``robotau design --params R.json --target GROUP``), recorded at the same truth and identified
 from the same start.
 
-    python benchmarks/sequential_design.py [--truth 4] [--target cmh+c1h | --criterion count]
+    python benchmarks/sequential_design.py [--truth 4] [--target cmh+c1h | --criterion count] [--given]
                                            [--seeds N] [--json-out benchmarks/sequential_design.json]
 
 TRUTH k is the new truth of ``benchmarks/experiment_design.py`` with numpy seed 100 + k; the
@@ -13,7 +13,9 @@ repeats that benchmark's for truth k. The second experiment is designed with the
 (30 s at 1 kHz, 15 periods, the sampled PID at 1 ms, 8192-count motor encoders) at the first
 identification's estimate, the truth unknown to it, for ``--target`` alone or, with
 ``--criterion count``, for the most groups within 2 % (``robotau design --criterion count``);
-its recording has noise seed 400 + k.
+its recording has noise seed 400 + k. ``--given``: the second experiment designed for both
+recordings together (``robotau design --given rec1.csv``: the criterion on the first
+recording's information at the estimate plus the experiment's).
 Reported for each identification: the groups within 2 % relative σ and each one's error
 against its truth; the same for both recordings identified together (``robotau identify
 rec1.csv rec2.csv``, :func:`identification.joint.identify_joint`, from the same start, and
@@ -51,7 +53,7 @@ import numpy as np  # noqa: E402
 from identification.experiment import TARGET_REL_STD, crb  # noqa: E402
 from identification.identify import identify  # noqa: E402
 from identification.joint import identify_joint  # noqa: E402
-from identification.optimal_design import DesignOptions, design  # noqa: E402
+from identification.optimal_design import DesignOptions, design, recorded_information  # noqa: E402
 from robotau_jax.params import load_params  # noqa: E402
 
 
@@ -105,7 +107,8 @@ def report(paths) -> str:
         short = ", ".join(f"{n} {g['rel_std_pct']:.3g}" for n, g in s["groups"].items()
                           if g["rel_std_pct"] > 100 * TARGET_REL_STD)
         b = r["bound_at_truth"]
-        rows.append(f"| {r['truth_seed']} | {r.get('criterion') and 'the most groups' or r['target']} | "
+        rows.append(f"| {r['truth_seed']} | {r.get('criterion') and 'the most groups' or r['target']}"
+                    + (", both together" if r.get("given_first") else "") + " | "
                     f"{f['n_within_2pct']}, {f['identify_wall_s']:.0f} s | {s['n_within_2pct']}"
                     + ("" if at_est is None else f" ({at_est})") + f", {s['identify_wall_s']:.0f} s | "
                     f"{n_pct} {g_pct['error_pct']:+.3g} %, {n_sig} {g_sig['error_sigma']:+.2f}σ | {short} | "
@@ -126,6 +129,8 @@ def main(argv=None) -> int:
     ap.add_argument("--target", default="cmh+c1h")
     ap.add_argument("--criterion", choices=("count",), default=None,
                     help="design the second experiment for the most groups within 2 %% instead of --target")
+    ap.add_argument("--given", action="store_true",
+                    help="design the second experiment for both recordings together (design --given rec1.csv)")
     ap.add_argument("--seeds", type=int, default=0)
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "sequential_design.json"))
     a = ap.parse_args(argv)
@@ -140,7 +145,7 @@ def main(argv=None) -> int:
            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
            "truth_seed": 100 + k}
     second = {"criterion": a.criterion} if a.criterion else {"target": a.target}
-    res.update(second)
+    res.update(second, given_first=a.given)
 
     d1 = design(shipped, opts, progress=True)
     names = d1["names"]
@@ -151,9 +156,13 @@ def main(argv=None) -> int:
     print(f"first: {f['n_within_2pct']}/24 within 2 %, identify {f['identify_wall_s']:.0f} s", flush=True)
 
     p_first = load_params(tmp / "r1.json")
-    d2 = design(p_first, dataclasses.replace(opts, **second), progress=True)
+    given = recorded_information([csv1], p_first) if a.given else None
+    d2 = design(p_first, dataclasses.replace(opts, **second), given=given, progress=True)
     at_estimate = 100 * d2["after"]
     res["second"] = {"design_wall_s": d2["wall_s"], "design_integration": d2["integration"]}
+    if a.given:
+        res["second"]["designed_n_within_2pct_together_at_estimate"] = int(
+            np.sum(100 * d2["after_together"] <= 100 * TARGET_REL_STD))
     if a.criterion:
         res["second"].update(designed_n_within_2pct_at_estimate=int(np.sum(at_estimate <= 100 * TARGET_REL_STD)),
                              designed_bound_pct_at_estimate=dict(zip(names, at_estimate.tolist())))

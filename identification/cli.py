@@ -48,7 +48,7 @@ class _Parser(argparse.ArgumentParser):
 # (checked for every command before it starts, :func:`identification.io.check_outputs`).
 OUTPUT_OPTIONS = ("out",)
 FIGURE_OPTIONS = ("plot",)
-INPUT_OPTIONS = ("recording", "input", "params", "init", "gains", "excitation")
+INPUT_OPTIONS = ("recording", "input", "params", "init", "gains", "excitation", "given")
 FIGURE_COMMANDS = ("figure22", "workspace")          # whose --out is a figure
 DIRECTORY_OPTIONS = ("plot_dir",)                    # folders of figures
 
@@ -65,7 +65,7 @@ def _check_files(args) -> None:
 
     inputs = given(INPUT_OPTIONS)
     # a recording's sidecar (same stem, .json) is an input too
-    inputs += [Path(q).with_suffix(".json") for q in given(("recording", "excitation")) if Path(q).name]
+    inputs += [Path(q).with_suffix(".json") for q in given(("recording", "excitation", "given")) if Path(q).name]
     outputs = given(OUTPUT_OPTIONS) if args.command != "demo" else []    # demo: a folder
     figures = given(FIGURE_OPTIONS) if args.command != "emps" else []     # emps: a folder
     if args.command in FIGURE_COMMANDS:

@@ -83,7 +83,7 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
     """``EXC.csv`` (t and the three references a controller replays, at the sample rate) and
     its sidecar ``EXC.json`` (the series, the controller timing, the predicted σ per group: the
     Cramér–Rao bound before and after the design, and the simulated repeats' where the design has
-    them)."""
+    them; designed with recordings already made, ``given``, the bound of all of them together)."""
     path = Path(path)
     side = path.with_suffix(".json")
     check_outputs([path, side], protect)
@@ -97,9 +97,11 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
         cols.update({c: u[:, k] for k, c in enumerate(EXC_COLS)})
     write_table(path, cols, protect=protect)
     rep = res.get("after_repeats")
+    tog = res.get("after_together")
     groups = {n: {"rel_std_pct_before": _pct(b), "rel_std_pct_after": _pct(a),
                   "rel_std_pct_repeats": None if rep is None else _pct(rep[i]),
-                  "identifiable": bool(a <= TARGET_REL_STD)}
+                  "identifiable": bool(a <= TARGET_REL_STD),
+                  "rel_std_pct_together": None if tog is None else _pct(tog[i])}
               for i, (n, b, a) in enumerate(zip(res["names"], res["before"], res["after"]))}
     meta = {"format": EXPERIMENT_FORMAT, "duration_s": float(o.duration),
             "sample_rate_hz": float(o.sample_rate),
@@ -117,6 +119,9 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
             "identifiable_after": int(sum(g["identifiable"] for g in groups.values())),
             "identifiable_repeats": None if rep is None else int(np.sum(np.asarray(rep) <= TARGET_REL_STD)),
             "identifiable_before": int(sum(b <= TARGET_REL_STD for b in res["before"])),
+            # the recordings already made that the design adds to, and the bound of all together
+            "given": res.get("given_recordings"),
+            "identifiable_together": None if tog is None else int(np.sum(np.asarray(tog) <= TARGET_REL_STD)),
             "wall_time_s": float(res["wall_s"])}
     write_json(side, meta)
     return path, side

@@ -174,8 +174,10 @@ def information(F: jax.Array, target: int | None = None, criterion: str = "D") -
 class _Design:
     """The experiment's closed loop and its information, as functions of the coefficients."""
 
-    def __init__(self, p: Params, opts: DesignOptions, t: np.ndarray):
+    def __init__(self, p: Params, opts: DesignOptions, t: np.ndarray, given: np.ndarray | None = None):
         self.p, self.opts, self.model = p, opts, Lagrange()
+        # the information of the recordings already made, which the experiment adds to
+        self.given = None if given is None else jnp.asarray(given)
         ro = opts.record
         self.umax = np.asarray(voltage_limits(p), float)
         res = _encoder_resolution(ro)
@@ -331,6 +333,8 @@ class _Design:
     def objective(self, a, b, v=None):
         F, y = self.fisher(a, b, v)
         F = F * self.opts.periods
+        if self.given is not None:
+            F = F + self.given
         info = information(F, self.target, self.opts.criterion)
         return -info + self.penalty(a, b, y), (info, y, F)
 
@@ -395,6 +399,27 @@ def predicted_spread(p: Params, opts: DesignOptions, experiment: Experiment) -> 
     return corrected(z, covariance(J, r), rep)[1]
 
 
+def recorded_information(paths, p: Params, *, highpass_hz: float | None = None) -> np.ndarray:
+    """The Fisher matrix ``(P, P)`` at ``p`` of the recordings ``paths`` in the design's log
+    groups: ΣJᵀJ of each recording's noise-scaled residuals as ``identify`` replays it (the
+    controller on the recorded encoders where it runs once per sample), with the RK4 steps
+    a doubling check accepts at ``p``. What identifying them together with the designed
+    experiment's recording adds its information to."""
+    from .identify import Problem, _Steps
+
+    groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
+    F = 0.0
+    for path in paths:
+        rec = load_recording(path)
+        prob = Problem(rec, p, groups, highpass_hz=highpass_hz)
+        if prob.measured_feedback:
+            steps = _Steps(rec, p, groups, model="lagrange", highpass_hz=highpass_hz, have=prob)
+            prob = steps(steps.fine(np.zeros(prob.P), "design point"))
+        J = prob.jacobian(np.zeros(prob.P))
+        F = F + J.T @ J
+    return np.asarray(F)
+
+
 def _adam(d: _Design, x: dict, scale, opts: DesignOptions, bar, hist: list,
           t0: float) -> tuple[tuple | None, dict]:
     """``opts.iterations`` of Adam on the design's criterion from ``x``: the best feasible
@@ -432,17 +457,23 @@ def _adam(d: _Design, x: dict, scale, opts: DesignOptions, bar, hist: list,
     return best, feas
 
 
-def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = True) -> dict:
+def design(p: Params, opts: DesignOptions | None = None, *, given: np.ndarray | None = None,
+           progress: bool = True) -> dict:
     """The experiment maximising the design's criterion (``opts.criterion``, or the bound of
     ``opts.target``): ``{"trajectory", "before",
     "after", "after_repeats", "history", "feasibility", "wall_s"}`` (before/after: the
     Cramér–Rao relative σ of every group for the whole experiment, at the starting and the
-    designed excitation; after_repeats: :func:`predicted_spread` of the designed one, or None)."""
+    designed excitation; after_repeats: :func:`predicted_spread` of the designed one, or None).
+
+    ``given``: the Fisher matrix ``(P, P)`` at ``p`` of the recordings already made
+    (:func:`recorded_information`), which the experiment's is added to: the criterion is that
+    of their sum, ``F_given + F``, the information of identifying all of them together
+    (``robotau identify A.csv B.csv``); ``after_together`` is its bound."""
     opts = opts or DesignOptions()
     t0 = time.perf_counter()
     period_n = int(round(opts.duration / opts.periods * opts.sample_rate)) + 1
     t_period = np.arange(period_n) / opts.sample_rate
-    d = _Design(p, opts, t_period)
+    d = _Design(p, opts, t_period, given)
     a0, b0, _ = d._init_coeffs(np.random.default_rng(opts.seed))
     scale = jnp.maximum(jnp.sqrt(jnp.mean(a0 ** 2 + b0 ** 2, axis=1, keepdims=True)), 1e-9)
     x = {"a": a0 / scale, "b": b0 / scale}
@@ -488,6 +519,8 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
     return {"trajectory": traj, "experiment": experiment, "names": names,
             "modes_hz": modes,
             "before": crb(np.asarray(F0)), "after": crb(np.asarray(F1)), "after_repeats": spread,
+            "after_together": None if given is None else crb(np.asarray(F1) + np.asarray(given)),
+            "before_together": None if given is None else crb(np.asarray(F0) + np.asarray(given)),
             "repeats_wall_s": None if spread is None else t_rep,
             "fisher": np.asarray(F1), "history": hist,
             "feasibility": d.feasibility(a_opt, b_opt, y1[:period_n]) | {
@@ -498,4 +531,5 @@ def design(p: Params, opts: DesignOptions | None = None, *, progress: bool = Tru
             "wall_s": time.perf_counter() - t0, "options": opts}
 
 
-__all__ = ["CRITERIA", "COUNT_WIDTH", "DesignOptions", "design", "information", "predicted_spread", "quantization_drift", "recording_options"]
+__all__ = ["CRITERIA", "COUNT_WIDTH", "DesignOptions", "design", "information", "predicted_spread", "quantization_drift",
+           "recorded_information", "recording_options"]

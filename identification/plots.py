@@ -323,9 +323,13 @@ def plot_experiment(path, res: dict) -> None:
                  title="spectrum of the applied voltage")
     ax[1, 0].legend(fontsize=8)
     rep = res.get("after_repeats")
-    _std_bars(ax[1, 1], res["names"], {"before (starting excitation)": 100 * np.asarray(res["before"]),
-                                       "after (designed)": 100 * np.asarray(res["after"])},
-              None if rep is None else ("after, simulated repeats", 100 * np.asarray(rep)))
+    bars = {"before (starting excitation)": 100 * np.asarray(res["before"]),
+            "after (designed)": 100 * np.asarray(res["after"])}
+    if res.get("after_together") is not None:
+        bars["after, with the given recordings"] = 100 * np.asarray(res["after_together"])
+    _std_bars(ax[1, 1], res["names"], bars,
+              None if rep is None or res.get("after_together") is not None
+              else ("after, simulated repeats", 100 * np.asarray(rep)))
     ax[1, 1].set(ylabel="relative std [%] (bars: Cramér–Rao)", title="predicted std per group")
     fig.suptitle(f"designed experiment: {t[-1]:g} s at {fs:g} Hz")
     fig.tight_layout()

@@ -297,6 +297,50 @@ def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
     assert not (tmp_path / "rec.csv").exists() and not (tmp_path / "r2.csv").exists()
 
 
+def test_design_given_a_recording_adds_to_its_information(tmp_path, run_cli):
+    """``design --given REC.csv``: the criterion is that of the recording's information and the
+    experiment's together (what identifying both together fits); the sidecar gives the bound of
+    both, which is below the experiment's own for every group."""
+    common = ("--duration", "1", "--rate", "1000", "--periods", "1", "--iterations", "2",
+              "--harmonics", "2", "--no-progress", "--repeats", "0")
+    rec = Path(__file__).resolve().parents[1] / "data" / "robotau_synthetic_01.csv"    # of the same arm
+    exc2 = tmp_path / "exc2.csv"
+    rc, d2 = run_cli("design", "--params", str(TRUTH), "--out", str(exc2), "--given", str(rec),
+                     "--seed", "1", "--plot", str(tmp_path / "exc2.png"), *common)
+    assert rc == 0, d2
+    side = json.loads(exc2.with_suffix(".json").read_text())
+    assert side["given"] == [{"recording": str(rec), "recording_fingerprint": load_recording(rec).fingerprint()}]
+    assert side["identifiable_together"] == d2["identifiable_together"] >= side["identifiable_after"]
+    for n, g in side["predicted"].items():
+        if g["rel_std_pct_after"] is not None:
+            assert g["rel_std_pct_together"] <= g["rel_std_pct_after"] * (1 + 1e-9), (n, g)
+    assert (tmp_path / "exc2.png").stat().st_size > 0
+    # the recording's information is what the criterion adds to
+    from identification.optimal_design import DesignOptions, _Design, information, recorded_information
+    from robotau_jax.params import load_params
+
+    p = load_params(TRUTH)
+    G = recorded_information([rec], p)
+    assert G.shape == (24, 24) and np.allclose(G, G.T) and np.all(np.linalg.eigvalsh(G) > -1e-6 * np.max(G))
+    opts = DesignOptions(duration=3.0, periods=3, n_harmonics=2, repeats=0)
+    given = _Design(p, opts, np.arange(1001) / 1000.0, G)
+    F = np.diag(np.logspace(0, 8, 24))               # an experiment's information over one period
+    given.fisher = lambda a, b, v: (jnp.asarray(F), None)
+    given.penalty = lambda a, b, y: 0.0
+    _, (info, _, F_all) = given.objective(None, None)
+    assert np.allclose(np.asarray(F_all), 3 * F + G, rtol=1e-12, atol=0)
+    assert np.isclose(float(info), float(information(jnp.asarray(3 * F + G))), rtol=1e-12)
+    assert float(info) > float(information(jnp.asarray(3 * F)))
+    # inputs are refused as outputs; a file that is not a recording is named
+    rc, e = run_cli("design", "--params", str(TRUTH), "--out", str(rec), "--given", str(rec), *common)
+    assert rc == 2 and str(rec) in e["error"]
+    rc, e = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "x.csv"), "--given",
+                    str(tmp_path / "none.csv"), *common)
+    assert rc == 2 and "none.csv" in e["error"] and not (tmp_path / "x.csv").exists()
+    rc, e = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "x.csv"), "--given", str(TRUTH), *common)
+    assert rc == 2 and str(TRUTH) in e["error"] and not (tmp_path / "x.csv").exists()
+
+
 def test_simulated_repeats_scatter_like_recordings_of_the_same_experiment(tmp_path):
     """identify's simulated repeats of a sampled-data experiment (the drive's loop on quantized
     encoders whose zeros fall anywhere within a count, replayed on its own encoders) scatter the

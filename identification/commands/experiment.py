@@ -60,6 +60,11 @@ def register(subparsers, parent):
                    help="design the experiment best for this base group alone (e.g. cmh+c1h), the "
                         "others unknown too, instead of the regularised D-criterion over all 24: the "
                         "smallest Cramer-Rao bound the design finds for it within the limits")
+    p.add_argument("--given", nargs="+", default=None, metavar="REC.csv",
+                   help="recordings of this arm already made: design the experiment that adds most to "
+                        "them (the criterion on their information and the experiment's together, as "
+                        "`robotau identify REC.csv ... NEW.csv` fits them all); the sidecar also "
+                        "gives the bound of all of them together")
     p.add_argument("--seed", type=O.integer, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_design)
@@ -69,7 +74,7 @@ def cmd_design(args):
     from robotau_jax.params import load_params
 
     from identification.experiment import save_experiment
-    from identification.optimal_design import DesignOptions, design
+    from identification.optimal_design import DesignOptions, design, recorded_information
     from identification.plots import plot_experiment
     from identification.synthesis import RecordOptions
 
@@ -88,10 +93,20 @@ def cmd_design(args):
                          repeats=args.repeats, target=args.target, criterion=args.criterion,
                          record=RecordOptions(motor_counts_per_rev=args.motor_counts),
                          highpass_hz=args.highpass)
-    res = design(p, opts, progress=not (args.no_progress or getattr(args, "json", False)))
+    given, protect = None, [args.params]
+    if args.given:
+        from identification.recording import load_recording
+
+        recs = [load_recording(g) for g in args.given]
+        protect += [x for r in recs for x in (r.path, r.sidecar)]
+        given = recorded_information(args.given, p, highpass_hz=args.highpass)
+    res = design(p, opts, given=given, progress=not (args.no_progress or getattr(args, "json", False)))
+    if args.given:
+        res["given_recordings"] = [{"recording": str(r.path), "recording_fingerprint": r.fingerprint()}
+                                   for r in recs]
     if args.plot:
         plot_experiment(args.plot, res)
-    csv, side = save_experiment(args.out, res, protect=[args.params])
+    csv, side = save_experiment(args.out, res, protect=protect)
     import numpy as np
 
     from identification.experiment import TARGET_REL_STD
@@ -106,11 +121,19 @@ def cmd_design(args):
            "identifiable_repeats": None if rep is None else int(sum(r <= TARGET_REL_STD for r in rep)),
            "repeats_rel_std_pct": None if rep is None else {n: pct(r) for n, r in zip(res["names"], rep)},
            "feasibility": res["feasibility"]}
+    tog = res.get("after_together")
+    if tog is not None:
+        obj["identifiable_together"] = int(sum(a <= TARGET_REL_STD for a in tog))
+        obj["predicted_rel_std_pct_together"] = {n: pct(a) for n, a in zip(res["names"], tog)}
     lines = [f"wrote {csv} and {side}: {args.duration:g} s at {args.rate:g} Hz, {res['wall_s']:.0f} s; "
              f"groups predicted within 2 %: {before} before, {after} after"
              + ("" if rep is None else f" ({obj['identifiable_repeats']} by {args.repeats} simulated repeats)")]
     if args.criterion == "count":
         lines.append(f"  designed for the most groups within 2 % at {args.params}")
+    if tog is not None:
+        lines.append(f"  with {', '.join(args.given)}: {obj['identifiable_together']} groups within 2 % "
+                     f"together ({int(sum(b <= TARGET_REL_STD for b in res['before_together']))} with the "
+                     "starting excitation)")
     if args.target is not None:
         t = res["names"].index(args.target)
         lines.append(f"  designed for {args.target} alone: its Cramer-Rao std {100 * res['before'][t]:.3g} % -> "
@@ -118,6 +141,7 @@ def cmd_design(args):
     for i, (n, b, a) in enumerate(zip(res["names"], res["before"], res["after"])):
         lines.append(f"  {n:12s} Cramer-Rao std {100 * b:10.3g} % -> {100 * a:10.3g} %"
                      + ("" if rep is None else f"; repeats {100 * rep[i]:10.3g} %")
+                     + ("" if tog is None else f"; together {100 * tog[i]:10.3g} %")
                      + ("" if a <= TARGET_REL_STD else "   (short of 2 %)"))
     emit(args, obj, "\n".join(lines))
     return 0
