@@ -45,6 +45,18 @@ REC = ROOT / "data" / "robotau_synthetic_01.csv"
 TRUTH = ROOT / "data" / "robotau_synthetic_01_true_params.json"
 
 
+def designed_recording(truth):
+    """A 30 s, 1 kHz recording at ``truth`` (noise seed 1) of an experiment designed there
+    (a short design: its recording is what matters here), the drive's PID sampled at 1 ms."""
+    opts = DesignOptions(duration=30.0, sample_rate=1000.0, controller_period=1e-3, periods=15,
+                         iterations=2, repeats=0)
+    exp = design(truth, opts, progress=False)["experiment"]
+    tmp = Path(tempfile.mkdtemp(prefix="robotau-designed-"))
+    cols, meta = synthesize(truth, seed=1, opts=recording_options(opts, exp))
+    save_recording(tmp / "rec.csv", cols, meta)
+    return load_recording(tmp / "rec.csv")
+
+
 def with_workers(k: int, fn):
     """``fn()`` with batches split in ``k`` parts."""
     saved = parallel.workers
@@ -128,14 +140,7 @@ def main(argv=None) -> int:
     groups = parse_estimate("unknown")
     res["shipped_recording"] = starts(Problem(load_recording(REC), truth, groups), 4, 10, cores)
     print("shipped recording, 4 starts:", res["shipped_recording"], flush=True)
-    # a designed experiment (a short design: its recording is what matters here)
-    opts = DesignOptions(duration=30.0, sample_rate=1000.0, controller_period=1e-3, periods=15,
-                         iterations=2, repeats=0)
-    exp = design(truth, opts, progress=False)["experiment"]
-    tmp = Path(tempfile.mkdtemp(prefix="robotau-parallel-"))
-    cols, meta = synthesize(truth, seed=1, opts=recording_options(opts, exp))
-    save_recording(tmp / "rec.csv", cols, meta)
-    rec = load_recording(tmp / "rec.csv")
+    rec = designed_recording(truth)
     res["window_1khz"] = starts(Problem(head(rec, 0.5), truth, groups), 8, 10, cores)
     print("0.5 s window of the 1 kHz recording, 8 starts:", res["window_1khz"], flush=True)
     # one start: its Jacobian's columns in parts, one per core, against in one computation

@@ -22,7 +22,6 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -31,18 +30,16 @@ import jax
 jax.config.update("jax_enable_x64", True)
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from identification.identify import Problem  # noqa: E402
-from identification.optimal_design import DesignOptions, design, recording_options  # noqa: E402
-from identification.parallel import run_all  # noqa: E402
 from identification.parametrization import parse_estimate  # noqa: E402
-from identification.recording import load_recording, save_recording  # noqa: E402
-from identification.repeats import BATCH, linearised_errors, repeat_residuals, repeat_run  # noqa: E402
+from identification.repeats import BATCH, batched_repeats, linearised_errors, repeat_residuals, repeat_run  # noqa: E402
 from identification.replay import closed_loop_fixed  # noqa: E402
-from identification.synthesis import synthesize  # noqa: E402
+from parallel_starts import designed_recording  # noqa: E402
 from robotau_jax.params import load_params  # noqa: E402
 
 TRUTH = ROOT / "data" / "robotau_synthetic_01_true_params.json"
@@ -52,7 +49,6 @@ def replayed_residuals(prob: Problem, z: np.ndarray, *, n: int, seed: int = 0) -
     """The baseline: :func:`repeat_residuals`' repeats (the same draws), each replayed on its
     own readings by a second simulation."""
     run = repeat_run(prob)
-    p = prob.params(jnp.asarray(z))
 
     @jax.jit
     @functools.partial(jax.vmap, in_axes=(None, 0, 0))
@@ -62,12 +58,7 @@ def replayed_residuals(prob: Problem, z: np.ndarray, *, n: int, seed: int = 0) -
                                       n_sub=prob.n_sub)
         return prob.weighted(y_r, meas[:, prob.idx]), ok & ok_r
 
-    m = -(-n // BATCH) * BATCH
-    offsets = jnp.asarray(np.random.default_rng([seed, 11]).uniform(size=(m, 6)))
-    keys = jax.random.split(jax.random.PRNGKey(seed), m)
-    out = run_all(lambda s: residual(p, offsets[s:s + BATCH], keys[s:s + BATCH]), range(0, m, BATCH))
-    assert all(bool(np.all(ok)) for _, ok in out)
-    return np.concatenate([np.asarray(r) for r, _ in out])[:n]
+    return batched_repeats(residual, prob.params(jnp.asarray(z)), n=n, seed=seed)
 
 
 def compare(prob: Problem, n: int) -> dict:
@@ -99,13 +90,7 @@ def main(argv=None) -> int:
     res: dict = {"command": "python benchmarks/repeats_replay.py " + " ".join(argv or sys.argv[1:]),
                  "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"}
     truth = load_params(TRUTH)
-    opts = DesignOptions(duration=30.0, sample_rate=1000.0, controller_period=1e-3, periods=15,
-                         iterations=2, repeats=0)
-    exp = design(truth, opts, progress=False)["experiment"]
-    tmp = Path(tempfile.mkdtemp(prefix="robotau-repeats-"))
-    cols, meta = synthesize(truth, seed=1, opts=recording_options(opts, exp))
-    save_recording(tmp / "rec.csv", cols, meta)
-    rec = load_recording(tmp / "rec.csv")
+    rec = designed_recording(truth)
     groups = parse_estimate("unknown")
     prob = Problem(rec, truth, groups)
     res["cases"] = []

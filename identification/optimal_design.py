@@ -56,6 +56,12 @@ inverse finite in directions the starting excitation leaves unexcited). Its boun
 is the smallest the design finds for it within the rig's limits (a local optimum): what any
 experiment the design can find within those limits leaves of that group.
 
+With ``given`` (the Fisher matrix of recordings already made, at ``p``:
+:func:`recorded_information`) the criterion is that of their information and the experiment's
+together, ``F_given + F``: the experiment for identifying all of them together
+(``robotau identify A.csv B.csv``), which puts its information where the recordings made
+leave the groups short instead of where any experiment alone would.
+
 The closed loop is integrated by RK4 with the steps its fastest mode at the workspace centre
 needs (:func:`identification.replay.substeps`) during the optimisation; the designed
 experiment's bound is computed with steps checked by doubling (:meth:`_Design.check_steps`):

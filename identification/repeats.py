@@ -111,7 +111,6 @@ def repeat_residuals(prob, z: np.ndarray, *, n: int = N_REPEATS, seed: int = 0) 
     the repeat's ``y`` (to rounding: 1e-7 σ on a 30 s, 1 kHz recording). So the residuals are
     ``y`` against what the sensors recorded, without a second simulation."""
     run = repeat_run(prob)
-    p = prob.params(jnp.asarray(z))
 
     @jax.jit
     @functools.partial(jax.vmap, in_axes=(None, 0, 0))
@@ -119,10 +118,23 @@ def repeat_residuals(prob, z: np.ndarray, *, n: int = N_REPEATS, seed: int = 0) 
         y, meas, ok = run(p, offsets, key)
         return prob.weighted(y, meas[:, prob.idx]), ok
 
+    return batched_repeats(residual, prob.params(jnp.asarray(z)), n=n, seed=seed)
+
+
+def repeat_draws(n: int, seed: int) -> tuple[jax.Array, jax.Array]:
+    """The encoder zeros ``(m, 6)`` (in counts) and noise keys ``(m,)`` of repeats 0 … m−1
+    (``m``: ``n`` rounded up to whole batches), the same for every ``n`` up to ``m``."""
     m = -(-n // BATCH) * BATCH
-    offsets = jnp.asarray(np.random.default_rng([seed, 11]).uniform(size=(m, 6)))
-    keys = jax.random.split(jax.random.PRNGKey(seed), m)
-    out = run_all(lambda s: residual(p, offsets[s:s + BATCH], keys[s:s + BATCH]), range(0, m, BATCH))
+    return (jnp.asarray(np.random.default_rng([seed, 11]).uniform(size=(m, 6))),
+            jax.random.split(jax.random.PRNGKey(seed), m))
+
+
+def batched_repeats(residual: Callable, p, *, n: int, seed: int) -> np.ndarray:
+    """``residual(p, offsets, keys) -> (r, ok)`` (batched over the repeats) of ``n`` repeats
+    drawn by :func:`repeat_draws`, in batches of :data:`BATCH` side by side: ``(n, m)``."""
+    offsets, keys = repeat_draws(n, seed)
+    out = run_all(lambda s: residual(p, offsets[s:s + BATCH], keys[s:s + BATCH]),
+                  range(0, offsets.shape[0], BATCH))
     if not all(bool(np.all(ok)) for _, ok in out):
         raise RuntimeError("simulated repeats: the closed loop fails at the estimate")
     return np.concatenate([np.asarray(r) for r, _ in out])[:n]

@@ -395,7 +395,7 @@ def test_a_repeats_residuals_are_those_of_its_replay_on_its_own_encoders(tmp_pat
 
     from identification.experiment import Experiment
     from identification.recording import save_recording
-    from identification.repeats import repeat_residuals, repeat_run
+    from identification.repeats import repeat_draws, repeat_residuals, repeat_run
     from identification.replay import closed_loop_fixed
     from identification.synthesis import FourierTrajectory, RecordOptions, synthesize
     from robotau_jax.params import load_params
@@ -409,12 +409,10 @@ def test_a_repeats_residuals_are_those_of_its_replay_on_its_own_encoders(tmp_pat
     prob = Problem(load_recording(tmp_path / "rec.csv"), p, [("KT2v",), ("KT1h",), ("Jmv", "Jp1v")])
     z = np.array([0.1, -0.2, 0.05])
     r = repeat_residuals(prob, z, n=3, seed=5)
-    # the same offsets and keys as repeat_residuals draws them
-    offsets = np.random.default_rng([5, 11]).uniform(size=(8, 6))
-    keys = jax.random.split(jax.random.PRNGKey(5), 8)
+    offsets, keys = repeat_draws(3, seed=5)            # the repeats repeat_residuals drew
     pz = prob.params(jnp.asarray(z))
     for k in range(3):
-        y, meas, ok = repeat_run(prob)(pz, jnp.asarray(offsets[k]), keys[k])
+        y, meas, ok = repeat_run(prob)(pz, offsets[k], keys[k])
         assert bool(ok)
         # the quantization inside the loop: the motor readings are off the exact angles
         assert float(jnp.max(jnp.abs(meas[:, :3] - y[:, :3]))) > 0
