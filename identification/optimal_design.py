@@ -413,15 +413,24 @@ def recorded_information(paths, p: Params, *, highpass_hz: float | None = None) 
     experiment's recording adds its information to."""
     from .identify import Problem, _Steps
 
+    from .io import DataError
+
     groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
-    F = 0.0
+    F, seen = 0.0, {}
     for path in paths:
         rec = load_recording(path)
+        # a copy would count the same noise twice
+        if rec.fingerprint() in seen:
+            raise DataError(f"{path}: the same recording as {seen[rec.fingerprint()]}; a recording counts once")
+        seen[rec.fingerprint()] = path
         prob = Problem(rec, p, groups, highpass_hz=highpass_hz)
         if prob.measured_feedback:
             steps = _Steps(rec, p, groups, model="lagrange", highpass_hz=highpass_hz, have=prob)
             prob = steps(steps.fine(np.zeros(prob.P), "design point"))
         J = prob.jacobian(np.zeros(prob.P))
+        if not np.all(np.isfinite(J)):
+            raise DataError(f"{path}: its closed-loop simulation fails at the parameters designed for "
+                            "(non-finite sensitivities); is it a recording of this arm?")
         F = F + J.T @ J
     return np.asarray(F)
 
