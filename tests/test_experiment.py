@@ -125,11 +125,18 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
     exact loop explains the recording at its truth, and its Jacobian matches finite
     differences."""
     exc = tmp_path / "exc.csv"
+    shipped = Path(__file__).resolve().parents[1] / "data" / "robotau_synthetic_01.csv"    # of the same arm
     rc, d = run_cli("design", "--params", str(TRUTH), "--duration", "1", "--rate", "1000",
                     "--periods", "1", "--iterations", "2", "--harmonics", "2", "--out", str(exc),
-                    "--plot", str(tmp_path / "exc.png"), "--no-progress", "--repeats", "0")
+                    "--plot", str(tmp_path / "exc.png"), "--no-progress", "--repeats", "0", "--given", str(shipped))
     assert rc == 0, d
     side = json.loads(exc.with_suffix(".json").read_text())
+    # --given: the bound of both together beside the experiment's own, below it for every group
+    assert side["given"] == [{"recording": str(shipped), "recording_fingerprint": load_recording(shipped).fingerprint()}]
+    assert side["identifiable_together"] == d["identifiable_together"] >= side["identifiable_after"]
+    for n, g in side["predicted"].items():
+        if g["rel_std_pct_after"] is not None:
+            assert g["rel_std_pct_together"] <= g["rel_std_pct_after"] * (1 + 1e-9), (n, g)
     assert side["format"] == "robotau-experiment/1" and side["voltage"]["type"] == "multisine"
     assert len(side["predicted"]) == 24 and d["identifiable_after"] == side["identifiable_after"]
     # --repeats 0: the bound only
@@ -299,22 +306,11 @@ def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
 
 def test_design_given_a_recording_adds_to_its_information(tmp_path, run_cli):
     """``design --given REC.csv``: the criterion is that of the recording's information and the
-    experiment's together (what identifying both together fits); the sidecar gives the bound of
-    both, which is below the experiment's own for every group."""
+    experiment's together (what identifying both together fits)."""
     common = ("--duration", "1", "--rate", "1000", "--periods", "1", "--iterations", "2",
               "--harmonics", "2", "--no-progress", "--repeats", "0")
     rec = Path(__file__).resolve().parents[1] / "data" / "robotau_synthetic_01.csv"    # of the same arm
-    exc2 = tmp_path / "exc2.csv"
-    rc, d2 = run_cli("design", "--params", str(TRUTH), "--out", str(exc2), "--given", str(rec),
-                     "--seed", "1", "--plot", str(tmp_path / "exc2.png"), *common)
-    assert rc == 0, d2
-    side = json.loads(exc2.with_suffix(".json").read_text())
-    assert side["given"] == [{"recording": str(rec), "recording_fingerprint": load_recording(rec).fingerprint()}]
-    assert side["identifiable_together"] == d2["identifiable_together"] >= side["identifiable_after"]
-    for n, g in side["predicted"].items():
-        if g["rel_std_pct_after"] is not None:
-            assert g["rel_std_pct_together"] <= g["rel_std_pct_after"] * (1 + 1e-9), (n, g)
-    assert (tmp_path / "exc2.png").stat().st_size > 0
+    # (the command's sidecar with --given: test_design_record_replay_and_its_gradient)
     # the recording's information is what the criterion adds to
     from identification.optimal_design import DesignOptions, _Design, information, recorded_information
     from robotau_jax.params import load_params
@@ -491,7 +487,7 @@ def test_the_design_criterion_and_the_criterion_for_one_group():
 
     from identification.optimal_design import _Design
 
-    stub = SimpleNamespace(fisher=lambda a, b, v: (jnp.asarray(F), None),
+    stub = SimpleNamespace(fisher=lambda a, b, v: (jnp.asarray(F), None), given=None,
                            opts=SimpleNamespace(periods=3, criterion="D"), target=t, penalty=lambda a, b, y: 0.0)
     val, (info, _, F3) = _Design.objective(stub, None, None)
     assert np.asarray(F3) == pytest.approx(3 * F, rel=1e-12)
