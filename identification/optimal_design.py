@@ -406,7 +406,7 @@ def predicted_spread(p: Params, opts: DesignOptions, experiment: Experiment) -> 
 
 
 def recorded_information(paths, p: Params, *, highpass_hz: float | None = None) -> np.ndarray:
-    """The Fisher matrix ``(P, P)`` at ``p`` of the recordings ``paths`` in the design's log
+    """The Fisher matrix ``(P, P)`` at ``p`` of the recordings ``paths`` (or loaded recordings) in the design's log
     groups: ΣJᵀJ of each recording's noise-scaled residuals as ``identify`` replays it (the
     controller on the recorded encoders where it runs once per sample), with the RK4 steps
     a doubling check accepts at ``p``. What identifying them together with the designed
@@ -418,7 +418,8 @@ def recorded_information(paths, p: Params, *, highpass_hz: float | None = None) 
     groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
     F, seen = 0.0, {}
     for path in paths:
-        rec = load_recording(path)
+        rec = path if hasattr(path, "fingerprint") else load_recording(path)     # a Recording, or its path
+        path = rec.path
         # a copy would count the same noise twice
         if rec.fingerprint() in seen:
             raise DataError(f"{path}: the same recording as {seen[rec.fingerprint()]}; a recording counts once")

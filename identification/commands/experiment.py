@@ -99,7 +99,7 @@ def cmd_design(args):
 
         recs = [load_recording(g) for g in args.given]
         protect += [x for r in recs for x in (r.path, r.sidecar)]
-        given = recorded_information(args.given, p, highpass_hz=args.highpass)
+        given = recorded_information(recs, p, highpass_hz=args.highpass)
     res = design(p, opts, given=given, progress=not (args.no_progress or getattr(args, "json", False)))
     if args.given:
         res["given_recordings"] = [{"recording": str(r.path), "recording_fingerprint": r.fingerprint()}
