@@ -45,7 +45,7 @@ from .io import DataError, check_outputs, read_json, write_json
 from .parametrization import group_initial_values, group_name, parse_estimate, scale_groups
 from .plots import plot_identification, plot_joint_std
 from .progress import log
-from .recording import load_recording
+from .recording import load_recording, refuse_copies
 from .replay import loop_setup, reads_recorded_encoders, substeps
 from .repeats import N_REPEATS, linearised_errors, repeat_residuals
 from .statistics import covariance, relative_errors
@@ -175,14 +175,7 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
             raise ValueError(f"{', '.join(given)} with --first: the first recording's starts are those of "
                              f"its identification, {first}")
     recs = [load_recording(p) for p in paths]
-    data = [hashlib.sha256(Path(r.path).read_bytes()).digest() for r in recs]
-    for k, rec in enumerate(recs):
-        if any(Path(rec.path).resolve() == Path(o.path).resolve() for o in recs[:k]):
-            raise DataError(f"{rec.path}: given twice; a recording counts once")
-        # a copy would count the same noise twice and halve every σ
-        same = [o for o, d in zip(recs[:k], data) if d == data[k]]
-        if same:
-            raise DataError(f"{rec.path}: the same data as {same[0].path} (a copy); a recording counts once")
+    refuse_copies(recs)
     figures = [] if plot is None else [Path(plot).with_name(f"{Path(plot).stem}-{k + 1}{Path(plot).suffix}")
                                        for k in range(len(recs))]
     ck = Path(str(out) + ".ckpt.npz") if out is not None else None

@@ -106,7 +106,7 @@ from robotau_jax.params import Params
 from .experiment import TARGET_REL_STD, Experiment, Multisine, crb, multisine
 from .parametrization import BASE_GROUPS_UNKNOWN, group_name, scale_groups
 from .progress import log, progress_bar
-from .recording import OUTPUTS, Recording, controller_cycles, load_recording, noise_sigmas, save_recording
+from .recording import OUTPUTS, Recording, controller_cycles, load_recording, noise_sigmas, refuse_copies, save_recording
 from .repeats import N_REPEATS, corrected, simulated_repeats
 from .replay import LoopSetup, closed_loop_fixed, oscillatory_modes_hz, substeps
 from .statistics import highpass
@@ -416,14 +416,11 @@ def recorded_information(paths, p: Params, *, highpass_hz: float | None = None) 
     from .io import DataError
 
     groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
-    F, seen = 0.0, {}
-    for path in paths:
-        rec = path if isinstance(path, Recording) else load_recording(path)
-        path, fp = rec.path, rec.fingerprint()
-        # a copy would count the same noise twice
-        if fp in seen:
-            raise DataError(f"{path}: the same recording as {seen[fp]}; a recording counts once")
-        seen[fp] = path
+    recs = [r if isinstance(r, Recording) else load_recording(r) for r in paths]
+    refuse_copies(recs)
+    F = 0.0
+    for rec in recs:
+        path = rec.path
         prob = Problem(rec, p, groups, highpass_hz=highpass_hz)
         if prob.measured_feedback:
             steps = _Steps(rec, p, groups, model="lagrange", highpass_hz=highpass_hz, have=prob)

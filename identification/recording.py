@@ -112,6 +112,19 @@ class Recording:
         return h.hexdigest()[:16]
 
 
+def refuse_copies(recs) -> None:
+    """Refuse a recording given twice among ``recs``: by its path (symlinks and ``..`` resolved)
+    or as a byte-identical copy of its data under another name. Fitted together, a copy counts
+    the same noise twice and shrinks every σ by √2; the sidecar does not matter, the samples do."""
+    data = [hashlib.sha256(Path(r.path).read_bytes()).digest() for r in recs]
+    for k, rec in enumerate(recs):
+        if any(Path(rec.path).resolve() == Path(o.path).resolve() for o in recs[:k]):
+            raise DataError(f"{rec.path}: given twice; a recording counts once")
+        same = [o for o, d in zip(recs[:k], data) if d == data[k]]
+        if same:
+            raise DataError(f"{rec.path}: the same data as {same[0].path} (a copy); a recording counts once")
+
+
 def sidecar_path(csv_path: str | os.PathLike) -> Path:
     return Path(csv_path).with_suffix(".json")
 

@@ -338,7 +338,7 @@ def test_design_given_a_recording_adds_to_its_information(tmp_path, run_cli):
 
     shutil.copy(rec, tmp_path / "copy.csv")
     shutil.copy(rec.with_suffix(".json"), tmp_path / "copy.json")
-    with pytest.raises(DataError, match="copy.csv: the same recording as"):
+    with pytest.raises(DataError, match="copy.csv: the same data as"):
         recorded_information([rec, tmp_path / "copy.csv"], p)
     rc, e = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "x.csv"), "--given", str(TRUTH), *common)
     assert rc == 2 and str(TRUTH) in e["error"] and not (tmp_path / "x.csv").exists()
