@@ -70,7 +70,8 @@ CLASSES = {
 }
 
 # options whose value is a file the command reads / writes (for telling inputs from results)
-INPUT_OPTS = {"--params", "--input", "--init", "--gains", "--data", "--validate"}
+INPUT_OPTS = {"--params", "--input", "--init", "--gains", "--data", "--validate", "--excitation",
+              "--given", "--first"}
 OUTPUT_OPTS = {"--out", "--plot"}
 FOLDER_OUTPUT = {("demo", "--out"), ("emps", "--plot")}
 FLAGS = {"--json", "--resume", "--no-progress", "--inductance", "--coulomb", "--voltage-limit",
@@ -342,6 +343,17 @@ def cases() -> list[Case]:
 
     # 1 -------------------------------------------------------------------------------------
     k = "1"
+    # design / record --excitation: an experiment's CSV and sidecar, the recordings it is designed with
+    DES = "design --params P.json --duration 1 --iterations 1 --no-progress"
+    add(C(k, "design --out equal to --given", f"{DES} --out rec.csv --given rec.csv --json", P, R,
+          culprit=("rec.csv",), max_wall=FAST_S))
+    add(C(k, "design --out a symlink to --given", f"{DES} --out link.csv --given rec.csv --json", P, R,
+          LINK("link.csv", "rec.csv"), culprit=("link.csv",), max_wall=FAST_S))
+    add(C(k, "design --out P.csv: its sidecar P.json is --params", f"{DES} --out P.csv --json", P,
+          culprit=("P.json",), max_wall=FAST_S))
+    add(C(k, "record --out equal to --excitation", "record --params P.json --excitation E.csv --out E.csv --json",
+          P, FILE("E.csv", "t,theta_ref,r_ref,z_ref\n0,1.5,0.45,0.5\n"), FILE("E.json", "{}\n"),
+          culprit=("E.csv",), max_wall=FAST_S))
     add(C(k, "--out equal to --plot", "trajectory line --out R.png --plot R.png --json",
           culprit=("R.png",)))
     add(C(k, "--plot the same file as --out, spelt ./S.png", f"{SIM} --out S.png --plot ./S.png --json",
@@ -658,6 +670,10 @@ def cases() -> list[Case]:
                      ("--rate", "inf"), ("--rate", "0"), ("--rate", "-5"), ("--rate", "nan")):
         add(C(k, f"simulate {opt} {val}", f"simulate --step vertical=10 {opt} {val} --out S.csv --json",
               culprit=(opt,)))
+    for opt, val in (("--duration", "nan"), ("--duration", "0"), ("--rate", "inf"), ("--rate", "-1"),
+                     ("--controller-period", "0"), ("--max-speed", "1 nan 1"), ("--margin", "-0.1")):
+        add(C(k, f"design {opt} {val}", f"design --params P.json {opt} {val} --out E.csv --json", P,
+              culprit=(opt,)))
     add(C(k, "simulate --step vertical=nan", "simulate --step vertical=nan --out S.csv --json",
           culprit=("--step",)))
     add(C(k, "simulate --step vertical=1e400", "simulate --step vertical=1e400 --out S.csv --json",
@@ -769,6 +785,31 @@ def cases() -> list[Case]:
           FILE("G1.json", '{"KT2v": 20000}\n'), culprit=("--first",), max_wall=FAST_S))
     add(C(k, "identify A.csv B.csv --first with --window", _identify("--first G1.json --window 0 --json",
           rec="rec.csv rec2.csv"), R, R2, FILE("G1.json", '{"KT2v": 20000}\n'), culprit=("--window",),
+          max_wall=FAST_S))
+    add(C(k, "design --out E.txt (not a CSV)", f"{DES} --out E.txt --json", P, culprit=("E.txt",), max_wall=FAST_S))
+    add(C(k, "design --margin 0.6", f"{DES} --out E.csv --margin 0.6 --json", P, culprit=("--margin",),
+          max_wall=FAST_S))
+    add(C(k, "design --target bogus", f"{DES} --out E.csv --target KT9b --json", P, culprit=("KT9b",),
+          max_wall=FAST_S))
+    add(C(k, "design --target with --criterion count", f"{DES} --out E.csv --target c2h --criterion count --json",
+          P, culprit=("--target", "--criterion"), max_wall=FAST_S))
+    add(C(k, "design --duration × --rate too many samples", "design --params P.json --duration 1e6 --rate 1e6 "
+          "--out E.csv --json", P, culprit=("--duration",), max_wall=FAST_S))
+    add(C(k, "design --given A.csv A.csv (a recording twice)", f"{DES} --out E.csv --given rec.csv rec.csv --json",
+          P, R, culprit=("rec.csv", "twice"), max_wall=FAST_S))
+    add(C(k, "design --given A.csv B.csv, B a copy of A", f"{DES} --out E.csv --given rec.csv rec2.csv --json",
+          P, R, REC("rec2"), culprit=("rec2.csv", "rec.csv"), max_wall=FAST_S))
+    add(C(k, "design --given a missing file", f"{DES} --out E.csv --given none.csv --json", P,
+          culprit=("none.csv",), max_wall=FAST_S))
+    add(C(k, "design --given a voltage table (no sidecar)", f"{DES} --out E.csv --given U.csv --json", P, U,
+          culprit=("U",), max_wall=FAST_S))
+    add(C(k, "record --excitation a missing file", "record --params P.json --excitation none.csv --out R.csv --json",
+          P, culprit=("none.csv",), max_wall=FAST_S))
+    add(C(k, "record --excitation without its sidecar", "record --params P.json --excitation E.csv --out R.csv "
+          "--json", P, FILE("E.csv", "t,theta_ref,r_ref,z_ref\n0,1.5,0.45,0.5\n"), culprit=("E.json",),
+          max_wall=FAST_S))
+    add(C(k, "record --excitation a recording's sidecar, not an experiment's",
+          "record --params P.json --excitation rec.csv --out R.csv --json", P, R, culprit=("rec.json",),
           max_wall=FAST_S))
     add(C(k, "sweep --metric bogus", f"{SWEEP} --out W.csv --plot W.png --metric bogus --json",
           culprit=("bogus",), max_wall=FAST_S))
@@ -1012,7 +1053,7 @@ def _files_of(argv: list[str]) -> tuple[set[str], set[str], set[str]]:
         inputs |= {rec, str(Path(rec).with_suffix(".json"))}
     if cmd == "identify":
         outputs |= {o + ".ckpt.npz" for o in outs}
-    if cmd == "record":
+    if cmd in ("record", "design"):                # REC.csv / EXC.csv and its sidecar
         outputs |= {str(Path(o).with_suffix(".json")) for o in outputs}
     return inputs, outputs - inputs, folders
 

@@ -160,6 +160,8 @@ def load_experiment(path: str | Path) -> tuple[Experiment, dict]:
     an edited CSV is not silently replaced by the sidecar's series."""
     path = Path(path)
     side = path.with_suffix(".json")
+    if not path.is_file():
+        raise DataError(f"{path}: experiment file not found")
     if not side.is_file():
         raise DataError(f"{path}: its sidecar {side.name} (written by robotau design) is not next to it")
     meta = read_json(side, "experiment sidecar")
