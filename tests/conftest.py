@@ -10,8 +10,14 @@ import sys
 import tempfile
 from pathlib import Path
 
-import jax
-import pytest
+# Most of the suite's time is XLA compiling hundreds of small programs that then run a few
+# times each; LLVM's optimisation of their machine code costs more than it saves there. The
+# level sets how fast the generated code runs, not which operations XLA's graph holds; a
+# user's runs keep XLA's default.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+import jax  # noqa: E402  (after XLA_FLAGS: the backend reads them when it starts)
+import pytest  # noqa: E402
 
 from identification.cli import compilation_cache
 
