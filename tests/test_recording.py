@@ -164,3 +164,19 @@ def test_cli_errors_name_the_file(tiny, tmp_path, capsys):
     rc = main(["identify", str(path), "--out", str(path)])
     assert rc == 2 and "refusing to overwrite" in capsys.readouterr().err
     assert _digest(path, sidecar_path(path)) == before
+
+
+def test_a_recording_counts_once_whatever_its_name_or_sidecar(tiny, tmp_path):
+    from identification.recording import refuse_copies
+
+    a = _copy(tiny, tmp_path, "a.csv")
+    (tmp_path / "sub").mkdir()
+    b = _copy(tiny, tmp_path, "b.csv")
+    # the same samples under another sidecar (a note added) are still the same noise
+    side = json.loads(sidecar_path(b).read_text())
+    sidecar_path(b).write_text(json.dumps({**side, "note": "re-described"}))
+    recs = [load_recording(p) for p in (a, tmp_path / "sub" / ".." / "a.csv", b)]
+    with pytest.raises(DataError, match=r"a\.csv: given twice"):
+        refuse_copies(recs[:2])
+    with pytest.raises(DataError, match=r"b\.csv: the same data as .*a\.csv \(a copy\)"):
+        refuse_copies([recs[0], recs[2]])
