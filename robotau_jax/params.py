@@ -252,7 +252,8 @@ def load_params(path: str | os.PathLike, base: str | Params = "thesis_tables") -
     """Read ``{name: value}`` JSON overriding ``base``.
 
     Also accepts an identification result (``{"parameters": {name: {"value": …}}}``), so the
-    output of ``robotau identify`` can be fed straight back as ``--params``.
+    output of ``robotau identify`` can be fed straight back as ``--params``; its other keys are
+    not read, and a parameter name among them is refused.
     """
     path = Path(path)
     if path.is_dir():
@@ -270,6 +271,12 @@ def load_params(path: str | os.PathLike, base: str | Params = "thesis_tables") -
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: expected a JSON object {{name: value}}")
     if "parameters" in raw and isinstance(raw["parameters"], dict):
+        # beside "parameters" the file's other keys are not read (a result's fit, groups, ...);
+        # a parameter among them would be silently dropped
+        stray = [k for k in raw if k != "parameters" and k in PARAM_NAMES]
+        if stray:
+            raise ValueError(f"{path}: {', '.join(stray)} beside 'parameters' would not be read; "
+                             "put every parameter inside 'parameters'")
         flat = {}
         for k, v in raw["parameters"].items():
             if isinstance(v, dict):

@@ -72,6 +72,12 @@ def test_load_partial_and_identification_result(tmp_path):
     assert p.KT2v == 15000.0 and p.KT2h == preset().KT2h
     f.write_text(json.dumps({"parameters": {"cmv": {"value": 0.25, "std": 0.01}}}))
     assert load_params(f).cmv == 0.25
+    # a result's other keys are not read; a parameter among them would be lost, so it is refused
+    f.write_text(json.dumps({"parameters": {"cmv": 0.25}, "fit": {"sigma_hat": 1.0}}))
+    assert load_params(f).cmv == 0.25
+    f.write_text(json.dumps({"parameters": {"cmv": 0.25}, "m2": 3.0}))
+    with pytest.raises(ValueError, match="partial.json: m2 beside 'parameters' would not be read"):
+        load_params(f)
 
 
 def test_load_errors(tmp_path):
