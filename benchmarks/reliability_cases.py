@@ -645,8 +645,12 @@ def cases() -> list[Case]:
     add(C(k, '--params {"parameters": [1, 2]}', "ik 0.5 0.2 0.3 --params P.json --json",
           FILE("P.json", '{"parameters": [1, 2]}\n'), culprit=("P.json", "parameters")))
     add(C(k, "--params duplicate key", "poles --params P.json --json",
-          FILE("P.json", '{"KT2v": 2e4, "KT2v": 3e4}\n'), expect="any", culprit=("P.json", "KT2v"),
-          note="the last value wins silently in Python's json"))
+          FILE("P.json", '{"KT2v": 2e4, "KT2v": 3e4}\n'), culprit=("P.json", "KT2v")))
+    add(C(k, "--params a parameter beside 'parameters'", "poles --params P.json --json",
+          FILE("P.json", '{"parameters": {"KT2v": 2e4}, "m2": 3.0}\n'), culprit=("P.json", "m2")))
+    add(C(k, "identify, a key twice in the sidecar", _identify("--json"),
+          REC(sidecar_text=lambda m: json.dumps(m)[:-1] + ', "sample_rate_hz": 100.0}\n'),
+          culprit=("rec.json", "sample_rate_hz")))
     add(C(k, "track --gains [1,2]", "track --gains G.json --json", FILE("G.json", "[1, 2]\n"),
           culprit=("G.json",)))
     add(C(k, 'track --gains {"gains":{"foo":1}}', "track --gains G.json --json",

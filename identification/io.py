@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robotau_jax._io import atomic_replace, atomic_write_text
+from robotau_jax._io import atomic_replace, atomic_write_text, unique_keys
 
 PathLike = str | os.PathLike
 
@@ -55,11 +55,12 @@ def _checked_int(text: str):
 
 
 def read_json(path: PathLike, what: str = "JSON file"):
-    """A strict JSON file (no NaN/Infinity tokens, no integer beyond a float's range);
-    errors name the file."""
+    """A strict JSON file (no NaN/Infinity tokens, no integer beyond a float's range, no key
+    twice in one object); errors name the file."""
     text = read_text(path, what)
     try:
-        return json.loads(text, parse_constant=_no_constant, parse_int=_checked_int)
+        return json.loads(text, parse_constant=_no_constant, parse_int=_checked_int,
+                          object_pairs_hook=unique_keys)
     except json.JSONDecodeError as e:
         raise DataError(f"{path}: not valid JSON ({e})") from None
     except ValueError as e:

@@ -1,4 +1,5 @@
-"""Atomic file writes: a reader sees the old file or the whole new one, never a part."""
+"""Files: atomic writes (a reader sees the old file or the whole new one, never a part) and
+JSON objects read strictly."""
 
 from __future__ import annotations
 
@@ -47,3 +48,14 @@ def atomic_replace(path: str | os.PathLike, write: Callable[[object], None], *,
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` so that a reader sees the old file or the whole new one."""
     atomic_replace(path, lambda f: f.write(text))
+
+
+def unique_keys(pairs: list[tuple[str, object]]) -> dict:
+    """``json.loads``' ``object_pairs_hook``: an object whose key appears twice is an error, not
+    its last value silently (which of the two did the writer mean?)."""
+    out: dict = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f"key {k!r} appears twice in one object")
+        out[k] = v
+    return out

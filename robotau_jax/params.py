@@ -43,6 +43,8 @@ from pathlib import Path
 
 import equinox as eqx
 
+from ._io import unique_keys
+
 Scalar = float  # a Python float, or a JAX scalar once inside jit/vmap
 
 JOINTS = ("b", "h", "v")
@@ -259,7 +261,8 @@ def load_params(path: str | os.PathLike, base: str | Params = "thesis_tables") -
     if path.is_dir():
         raise ValueError(f"{path}: is a directory, not a parameter file")
     try:
-        raw = json.loads(path.read_bytes().decode("utf-8-sig"), parse_constant=_reject_constant)
+        raw = json.loads(path.read_bytes().decode("utf-8-sig"), parse_constant=_reject_constant,
+                         object_pairs_hook=unique_keys)
     except FileNotFoundError:
         raise ValueError(f"{path}: parameter file not found") from None
     except UnicodeDecodeError:
@@ -270,7 +273,9 @@ def load_params(path: str | os.PathLike, base: str | Params = "thesis_tables") -
         raise ValueError(f"{path}: {e}") from None
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: expected a JSON object {{name: value}}")
-    if "parameters" in raw and isinstance(raw["parameters"], dict):
+    if "parameters" in raw and not isinstance(raw["parameters"], dict):
+        raise ValueError(f"{path}: 'parameters' must be an object {{name: value}}")
+    if "parameters" in raw:
         # beside "parameters" the file's other keys are not read (a result's fit, groups, ...);
         # a parameter among them would be silently dropped
         stray = [k for k in raw if k != "parameters" and k in PARAM_NAMES]

@@ -78,6 +78,16 @@ def test_load_partial_and_identification_result(tmp_path):
     f.write_text(json.dumps({"parameters": {"cmv": 0.25}, "m2": 3.0}))
     with pytest.raises(ValueError, match="partial.json: m2 beside 'parameters' would not be read"):
         load_params(f)
+    f.write_text('{"KT2v": 2e4, "KT2v": 3e4}')
+    with pytest.raises(ValueError, match="partial.json: key 'KT2v' appears twice"):
+        load_params(f)
+    from identification.io import DataError, read_json
+
+    with pytest.raises(DataError, match="partial.json: key 'KT2v' appears twice"):
+        read_json(f)
+    f.write_text(json.dumps({"parameters": [0.25]}))
+    with pytest.raises(ValueError, match="partial.json: 'parameters' must be an object"):
+        load_params(f)
 
 
 def test_load_errors(tmp_path):
