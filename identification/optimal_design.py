@@ -104,9 +104,11 @@ from robotau_jax.models import Lagrange
 from robotau_jax.params import Params
 
 from .experiment import TARGET_REL_STD, Experiment, Multisine, crb, multisine
+from .io import DataError
 from .parametrization import BASE_GROUPS_UNKNOWN, group_name, scale_groups
 from .progress import log, progress_bar
-from .recording import OUTPUTS, Recording, controller_cycles, load_recording, noise_sigmas, refuse_copies, save_recording
+from .recording import (OUTPUTS, Recording, controller_cycles, load_recording, noise_sigmas, refuse_copies,
+                        save_recording)
 from .repeats import N_REPEATS, corrected, simulated_repeats
 from .replay import LoopSetup, closed_loop_fixed, oscillatory_modes_hz, substeps
 from .statistics import highpass
@@ -413,21 +415,18 @@ def recorded_information(paths, p: Params, *, highpass_hz: float | None = None) 
     experiment's recording adds its information to."""
     from .identify import Problem, _Steps
 
-    from .io import DataError
-
     groups = [tuple(g) for g in BASE_GROUPS_UNKNOWN]
     recs = [r if isinstance(r, Recording) else load_recording(r) for r in paths]
     refuse_copies(recs)
     F = 0.0
     for rec in recs:
-        path = rec.path
         prob = Problem(rec, p, groups, highpass_hz=highpass_hz)
         if prob.measured_feedback:
             steps = _Steps(rec, p, groups, model="lagrange", highpass_hz=highpass_hz, have=prob)
             prob = steps(steps.fine(np.zeros(prob.P), "design point"))
         J = prob.jacobian(np.zeros(prob.P))
         if not np.all(np.isfinite(J)):
-            raise DataError(f"{path}: its closed-loop simulation fails at the parameters designed for "
+            raise DataError(f"{rec.path}: its closed-loop simulation fails at the parameters designed for "
                             "(non-finite sensitivities); is it a recording of this arm?")
         F = F + J.T @ J
     return np.asarray(F)
