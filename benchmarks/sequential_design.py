@@ -162,7 +162,7 @@ def main(argv=None) -> int:
     res["second"] = {"design_wall_s": d2["wall_s"], "design_integration": d2["integration"]}
     if a.given:
         res["second"]["designed_n_within_2pct_together_at_estimate"] = int(
-            np.sum(100 * d2["after_together"] <= 100 * TARGET_REL_STD))
+            np.sum(d2["after_together"] <= TARGET_REL_STD))
     if a.criterion:
         res["second"].update(designed_n_within_2pct_at_estimate=int(np.sum(at_estimate <= 100 * TARGET_REL_STD)),
                              designed_bound_pct_at_estimate=dict(zip(names, at_estimate.tolist())))

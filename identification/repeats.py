@@ -131,7 +131,7 @@ def repeat_draws(n: int, seed: int) -> tuple[jax.Array, jax.Array]:
 
 def batched_repeats(residual: Callable, p, *, n: int, seed: int) -> np.ndarray:
     """``residual(p, offsets, keys) -> (r, ok)`` (batched over the repeats) of ``n`` repeats
-    drawn by :func:`repeat_draws`, in batches of :data:`BATCH` side by side: ``(n, m)``."""
+    drawn by :func:`repeat_draws`, in batches of :data:`BATCH` side by side: ``(n, residuals)``."""
     offsets, keys = repeat_draws(n, seed)
     out = run_all(lambda s: residual(p, offsets[s:s + BATCH], keys[s:s + BATCH]),
                   range(0, offsets.shape[0], BATCH))
