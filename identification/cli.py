@@ -124,6 +124,11 @@ def run_guarded(prog: str, func, args) -> int:
 
 
 def _error(prog: str, msg: str, as_json: bool, label: str = "error: ") -> None:
+    # the library's messages name their function ("design: …") for callers from Python; on the
+    # command line the program's name says it already
+    cmd = prog.split()[-1] + ": "
+    if msg.startswith(cmd):
+        msg = msg[len(cmd):]
     if as_json:
         print(json.dumps({"error": msg}), flush=True)
     print(f"{prog}: {label}{msg}", file=sys.stderr, flush=True)

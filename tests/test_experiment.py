@@ -243,7 +243,8 @@ def test_design_and_record_refuse_bad_input_before_any_work(tmp_path, run_cli):
     rc, d = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "exc.csv"), "--margin", "0.6")
     assert rc == 2 and "--margin" in d["error"]
     rc, d = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "exc.csv"), "--target", "KT9b")
-    assert rc == 2 and "--target KT9b" in d["error"] and "cmh+c1h" in d["error"]
+    # the library's "design: " prefix is not repeated after the program's own name
+    assert rc == 2 and d["error"].startswith("--target KT9b") and "cmh+c1h" in d["error"]
     rc, d = run_cli("design", "--params", str(TRUTH), "--out", str(tmp_path / "exc.csv"), "--target", "c2h",
                     "--criterion", "count")
     assert rc == 2 and "--target c2h" in d["error"] and "--criterion count" in d["error"]
