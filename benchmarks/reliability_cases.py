@@ -57,11 +57,12 @@ IDENT = "--starts 1 --max-iter 2 --no-progress"
 TIMEOUT = 300.0
 FAST_S = 10.0                       # "fails within a few seconds" (JAX import included)
 CKPT = "R.json.ckpt.npz"            # identify --out R.json checkpoints here
+DES_CKPT = "E.csv.ckpt.npz"         # design --out E.csv checkpoints here
 
 CLASSES = {
     "1": "an output equal to another output or to an input (also through a symlink)",
     "2": "file-system faults",
-    "3": "checkpoints of identify --resume",
+    "3": "checkpoints of identify --resume and design --resume",
     "4": "valid JSON of the wrong shape",
     "5": "non-finite or out-of-range numbers",
     "6": "options that can be checked up front (timed)",
@@ -183,34 +184,49 @@ def _interrupt_run_args(out: str = "R.json") -> list[str]:
             "--no-progress"]
 
 
-def real_checkpoint() -> bytes | None:
-    """A genuine checkpoint of ``identify rec.csv --out R.json --starts 1 ...``: made by the
-    Ctrl-C case (or here, the same way, when that case was not run)."""
-    if "real" not in _CKPT_CACHE:
+def _design_run_args(out: str = "E.csv") -> list[str]:
+    return ["design", "--params", "P.json", "--duration", "1", "--iterations", "40", "--repeats", "0",
+            "--no-progress", "--out", out]
+
+
+# what makes a genuine checkpoint: the files the run needs, its arguments, where it checkpoints
+_CKPT_RUNS = {"identify": (lambda d: REC()(d), _interrupt_run_args, CKPT),
+              "design": (lambda d: PARAMS()(d), _design_run_args, DES_CKPT)}
+
+
+def real_checkpoint(run: str = "identify") -> bytes | None:
+    """A genuine checkpoint of ``identify rec.csv --out R.json --starts 1 ...`` (or of ``design
+    --out E.csv ...``): made by the Ctrl-C case (or here, the same way, when that case was not
+    run)."""
+    if run not in _CKPT_CACHE:
+        setup, args, name = _CKPT_RUNS[run]
         with tempfile.TemporaryDirectory(prefix="robotau-ckpt-") as tmp:
             d = Path(tmp)
-            REC()(d)
-            proc = subprocess.Popen(_command(_interrupt_run_args()), cwd=d, env=_env(),
+            setup(d)
+            proc = subprocess.Popen(_command(args()), cwd=d, env=_env(),
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            _interrupt_when(proc, d / CKPT, TIMEOUT)
+            _interrupt_when(proc, d / name, TIMEOUT)
             try:
                 proc.wait(timeout=TIMEOUT)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-            if "real" not in _CKPT_CACHE and (d / CKPT).is_file():
-                _CKPT_CACHE["real"] = (d / CKPT).read_bytes()
-    return _CKPT_CACHE.get("real")
+            if run not in _CKPT_CACHE and (d / name).is_file():
+                _CKPT_CACHE[run] = (d / name).read_bytes()
+    return _CKPT_CACHE.get(run)
 
 
-def _stash_checkpoint(d: Path) -> None:
-    if (d / CKPT).is_file() and "real" not in _CKPT_CACHE:
-        _CKPT_CACHE["real"] = (d / CKPT).read_bytes()
+def _stash_checkpoint(run: str = "identify"):
+    def stash(d: Path) -> None:
+        name = _CKPT_RUNS[run][2]
+        if (d / name).is_file() and run not in _CKPT_CACHE:
+            _CKPT_CACHE[run] = (d / name).read_bytes()
+    return stash
 
 
-def CKPT_FILE(kind: str, name: str = CKPT):
+def CKPT_FILE(kind: str, name: str = CKPT, run: str = "identify"):
     """A checkpoint for --resume: empty, truncated, random, missing-key, missing-state,
-    pickled, wrong-shape, or the genuine one (``real``)."""
+    pickled, wrong-shape, or the genuine one (``real``) of ``run``."""
     def f(d: Path):
         import numpy as np
 
@@ -224,7 +240,7 @@ def CKPT_FILE(kind: str, name: str = CKPT):
         if kind == "pickle":
             np.savez(p, Z=np.array([{"a": 1}], dtype=object))     # p ends in .npz
             return
-        real = real_checkpoint()
+        real = real_checkpoint(run)
         if real is None:
             raise RuntimeError("no genuine checkpoint could be made (the Ctrl-C run finished "
                                "before its first checkpoint)")
@@ -317,6 +333,17 @@ def _resumed(d: Path) -> str | None:
     except (OSError, ValueError):
         return "no readable R.json"
     return None if isinstance(it, int) else f"R.json says resumed_from_iteration = {it!r}"
+
+
+def _design_resumed(d: Path) -> str | None:
+    try:
+        side = json.loads((d / "E.json").read_text())
+    except (OSError, ValueError):
+        return "no readable E.json"
+    if (d / DES_CKPT).exists():
+        return f"{DES_CKPT} left after the design was written"
+    it = side.get("resumed_from_iteration")
+    return None if isinstance(it, int) and it > 0 else f"E.json says resumed_from_iteration = {it!r}"
 
 
 def _sidecar_edit(**kv):
@@ -556,7 +583,7 @@ def cases() -> list[Case]:
     k = "3"
     add(C(k, "Ctrl-C after the first checkpoint (a previous R.json exists)",
           shlex.join(_interrupt_run_args()) + " --json", R, PRIOR("R.json"), interrupt=CKPT,
-          expect="any", after=_stash_checkpoint,
+          expect="any", after=_stash_checkpoint(),
           note="SIGINT once R.json.ckpt.npz appears; exit 130 expected, R.json kept"))
     add(C(k, "--resume from the genuine checkpoint of that run", _identify("--resume --json"), R,
           PRIOR("R.json"), CKPT_FILE("real"), expect="ok", may_delete=(CKPT,),
@@ -581,6 +608,31 @@ def cases() -> list[Case]:
           DIR(CKPT), culprit=(CKPT,)))
     add(C(k, "--resume with no checkpoint (must say so and run)", _identify("--resume --json"), R,
           expect="ok", stderr_has="no checkpoint", modes={"R.json": None}))
+    # design: the same, for its optimisation's checkpoint
+    DRUN = shlex.join(_design_run_args())
+    add(C(k, "design: Ctrl-C after the first checkpoint (a previous E.csv exists)", DRUN + " --json", P,
+          PRIOR("E.csv"), interrupt=DES_CKPT, expect="any", after=_stash_checkpoint("design"),
+          note="SIGINT once E.csv.ckpt.npz appears; exit 130 expected, E.csv kept"))
+    add(C(k, "design --resume from the genuine checkpoint of that run", DRUN + " --resume --json", P,
+          CKPT_FILE("real", DES_CKPT, "design"), expect="ok", may_delete=(DES_CKPT,),
+          modes={"E.csv": None, "E.json": None}, verify=_design_resumed, note="continues the interrupted run"))
+    add(C(k, "design --resume, checkpoint empty", DRUN + " --resume --json", P,
+          CKPT_FILE("empty", DES_CKPT, "design"), culprit=(DES_CKPT,), max_wall=FAST_S))
+    add(C(k, "design --resume, checkpoint truncated", DRUN + " --resume --json", P,
+          CKPT_FILE("truncated", DES_CKPT, "design"), culprit=(DES_CKPT,), max_wall=FAST_S))
+    add(C(k, "design --resume, checkpoint without 'fingerprint'", DRUN + " --resume --json", P,
+          CKPT_FILE("missing-key", DES_CKPT, "design"), culprit=(DES_CKPT,), max_wall=FAST_S))
+    add(C(k, "design --resume, checkpoint without state s0", DRUN + " --resume --json", P,
+          CKPT_FILE("missing-state", DES_CKPT, "design"), culprit=(DES_CKPT,), max_wall=FAST_S))
+    add(C(k, "design --resume, checkpoint of a different design (--seed 1)",
+          DRUN + " --seed 1 --resume --json", P, CKPT_FILE("real", DES_CKPT, "design"),
+          culprit=(DES_CKPT, "different design"), max_wall=FAST_S))
+    add(C(k, "design --resume, checkpoint path is a directory", DRUN + " --resume --json", P,
+          DIR(DES_CKPT), culprit=(DES_CKPT,), max_wall=FAST_S))
+    add(C(k, "design --resume, checkpoint identify's (not a design's)", DRUN + " --resume --json", P,
+          CKPT_FILE("real", DES_CKPT), culprit=(DES_CKPT,), max_wall=FAST_S))
+    add(C(k, "design --resume with no checkpoint (must say so and run)", DRUN + " --resume --json", P,
+          expect="ok", stderr_has="no checkpoint", modes={"E.csv": None}))
 
     # 4 -------------------------------------------------------------------------------------
     k = "4"

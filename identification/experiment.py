@@ -122,7 +122,8 @@ def save_experiment(path: str | Path, res: dict, *, protect=()) -> tuple[Path, P
             # the recordings already made that the design adds to, and the bound of all together
             "given": res.get("given_recordings"),
             "identifiable_together": None if tog is None else int(np.sum(np.asarray(tog) <= TARGET_REL_STD)),
-            "wall_time_s": float(res["wall_s"])}
+            "wall_time_s": float(res["wall_s"]),
+            "resumed_from_iteration": res.get("resumed_from_iteration")}
     write_json(side, meta)
     return path, side
 

@@ -234,6 +234,32 @@ def load_checkpoint(path: Path, required: Sequence[str] = ()) -> dict:
     return out
 
 
+def tree_arrays(tree) -> list[np.ndarray]:
+    """The array leaves of a pytree (an optimiser's state), as a checkpoint stores them."""
+    import equinox as eqx
+    import jax
+
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(eqx.filter(tree, eqx.is_array))]
+
+
+def restore_tree(fresh, leaves: Sequence[np.ndarray], path: Path):
+    """``fresh`` (a pytree of the run's own making) with its array leaves replaced by a
+    checkpoint's ``leaves`` (:func:`tree_arrays`); a checkpoint whose arrays do not fit it is
+    one :class:`DataError` naming ``path``."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    dyn, static = eqx.partition(fresh, eqx.is_array)
+    old = jax.tree_util.tree_leaves(dyn)
+    if len(old) != len(leaves) or any(o.shape != np.shape(x) for o, x in zip(old, leaves)):
+        raise DataError(f"{path}: checkpoint does not match this run's state; delete it to start "
+                        "over, or run without --resume")
+    dyn = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(dyn),
+                                       [jnp.asarray(x, dtype=o.dtype) for o, x in zip(old, leaves)])
+    return eqx.combine(dyn, static)
+
+
 CSV_COLUMNS = ("t",) + tuple(
     f"{d}{n}" for d in ("", "d", "dd") for n in ("x", "y", "z", "theta", "r", "z_joint")
 )

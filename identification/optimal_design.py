@@ -88,7 +88,10 @@ at the design point (:func:`predicted_spread`, :mod:`identification.repeats`).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
+import os
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -104,7 +107,7 @@ from robotau_jax.models import Lagrange
 from robotau_jax.params import Params
 
 from .experiment import TARGET_REL_STD, Experiment, Multisine, crb, multisine
-from .io import DataError
+from .io import DataError, load_checkpoint, restore_tree, save_checkpoint, tree_arrays
 from .parametrization import BASE_GROUPS_UNKNOWN, group_name, scale_groups
 from .progress import log, progress_bar
 from .recording import (OUTPUTS, Recording, controller_cycles, load_recording, noise_sigmas, refuse_copies,
@@ -432,12 +435,56 @@ def recorded_information(paths, p: Params, *, highpass_hz: float | None = None) 
     return np.asarray(F)
 
 
-def _adam(d: _Design, x: dict, scale, opts: DesignOptions, bar, hist: list,
-          t0: float) -> tuple[tuple | None, dict]:
+CHECKPOINT_KEYS = ("fingerprint", "iteration", "n_x", "n_state", "has_best", "best_rank", "history",
+                   "elapsed")
+
+
+def fingerprint(p: Params, opts: DesignOptions, given: np.ndarray | None) -> str:
+    """What a design's checkpoint must have been made from: the parameters, every option and
+    the information of the recordings given."""
+    h = hashlib.sha256()
+    h.update(json.dumps({k: float(v) for k, v in p.to_dict().items()}, sort_keys=True).encode())
+    h.update(json.dumps(dataclasses.asdict(opts), sort_keys=True, default=str).encode())
+    h.update(b"" if given is None else np.ascontiguousarray(given, dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _read_checkpoint(path: Path, fp: str) -> dict | None:
+    """The arrays of a design's checkpoint made with fingerprint ``fp``, checked before any work
+    (None, said so, where there is none); one that cannot be read, is incomplete or belongs to
+    another design is refused, naming it and how to go on."""
+    if not path.is_file():
+        log(f"no checkpoint {path} to resume from: starting from the beginning")
+        return None
+    ck = load_checkpoint(path, CHECKPOINT_KEYS)
+    if str(ck["fingerprint"]) != fp:
+        raise ValueError(f"{path}: checkpoint belongs to a different design (parameters, options or "
+                         "recordings given differ); delete it or drop --resume")
+    n_x, n_state = int(ck["n_x"]), int(ck["n_state"])
+    keys = ([f"x{k}" for k in range(n_x)] + [f"s{k}" for k in range(n_state)]
+            + ([f"b{k}" for k in range(n_x)] if bool(ck["has_best"]) else []))
+    if any(k not in ck for k in keys):
+        raise DataError(f"{path}: the checkpoint is incomplete (design state); delete it to start "
+                        "over, or run without --resume")
+    try:
+        ck["history"] = json.loads(str(ck["history"]))
+    except ValueError:
+        raise DataError(f"{path}: the checkpoint is unreadable (its history); delete it to start "
+                        "over, or run without --resume") from None
+    return ck
+
+
+def _adam(d: _Design, x: dict, scale, opts: DesignOptions, bar, hist: list, t0: float, *,
+          checkpoint: Path | None = None, fp: str = "",
+          resume_from: dict | None = None) -> tuple[tuple | None, dict, int | None, float]:
     """``opts.iterations`` of Adam on the design's criterion from ``x``: the best feasible
-    iterate ``(rank, x)`` (None if none was feasible) and the last iterate's feasibility. The
-    rank is the criterion's value or, for the count, the groups within the target first (the
-    soft count's value can rise while a group slips past the target)."""
+    iterate ``(rank, x)`` (None if none was feasible), the last iterate's feasibility, and the
+    iteration a resumed run continued from (else None) with the seconds spent before it.
+    The rank is the criterion's value or, for the count, the groups within the target first
+    (the soft count's value can rise while a group slips past the target). With
+    ``checkpoint`` the whole loop state is saved after every iteration (with fingerprint
+    ``fp``); ``resume_from``, such a checkpoint's arrays (:func:`_read_checkpoint`), continues
+    from it exactly."""
     import optax
 
     def loss(x):
@@ -446,8 +493,21 @@ def _adam(d: _Design, x: dict, scale, opts: DesignOptions, bar, hist: list,
     step_fn = jax.jit(jax.value_and_grad(loss, has_aux=True))
     opt = optax.adam(opts.learning_rate)
     state = opt.init(x)
-    best, feas = None, {}
-    for it in range(opts.iterations):
+    best, feas, it0, elapsed0, resumed_at = None, {}, 0, 0.0, None
+    if resume_from is not None:
+        ck, path = resume_from, checkpoint
+        fresh = x
+        x = restore_tree(fresh, [ck[f"x{k}"] for k in range(int(ck["n_x"]))], path)
+        state = restore_tree(state, [ck[f"s{k}"] for k in range(int(ck["n_state"]))], path)
+        if bool(ck["has_best"]):
+            best = (tuple(ck["best_rank"].tolist()),
+                    restore_tree(fresh, [ck[f"b{k}"] for k in range(int(ck["n_x"]))], path))
+        hist[:] = ck["history"]
+        it0, elapsed0 = int(ck["iteration"]), float(ck["elapsed"])
+        resumed_at = it0
+        bar.update(it0)
+    t_base = t0 - elapsed0                      # elapsed times count the interrupted run's too
+    for it in range(it0, opts.iterations):
         (val, (info, y, F)), g = step_fn(x)
         val, info = float(val), float(info)
         feas = d.feasibility(x["a"] * scale, x["b"] * scale, y)
@@ -455,7 +515,7 @@ def _adam(d: _Design, x: dict, scale, opts: DesignOptions, bar, hist: list,
             s <= v * (1 + 1e-6) for s, v in zip(feas["max_speed"], opts.max_speed))
         within = int(np.sum(crb(np.asarray(F)) <= TARGET_REL_STD))
         hist.append({"iteration": it, "objective": val, "information": info,
-                     "within_target": within, "feasible": ok, "elapsed_s": time.perf_counter() - t0})
+                     "within_target": within, "feasible": ok, "elapsed_s": time.perf_counter() - t_base})
         rank = (within, info) if opts.criterion == "count" else (info,)
         if ok and (best is None or rank > best[0]):
             best = (rank, x)
@@ -464,25 +524,44 @@ def _adam(d: _Design, x: dict, scale, opts: DesignOptions, bar, hist: list,
             break
         upd, state = opt.update(g, state, x)
         x = optax.apply_updates(x, upd)
+        if checkpoint is not None:
+            xs, ss = tree_arrays(x), tree_arrays(state)
+            bs = tree_arrays(best[1]) if best is not None else []
+            save_checkpoint(checkpoint, fingerprint=fp, iteration=it + 1, n_x=len(xs), n_state=len(ss),
+                            has_best=best is not None,
+                            best_rank=np.asarray(best[0] if best is not None else (), dtype=np.float64),
+                            history=json.dumps(hist), elapsed=time.perf_counter() - t_base,
+                            **{f"x{k}": a for k, a in enumerate(xs)}, **{f"s{k}": a for k, a in enumerate(ss)},
+                            **{f"b{k}": a for k, a in enumerate(bs)})
         bar.update(1)
         bar.set_postfix_str(f"information {info:.4g}  within 2 % {within}  feasible {ok}")
-    return best, feas
+    return best, feas, resumed_at, elapsed0
 
 
 def design(p: Params, opts: DesignOptions | None = None, *, given: np.ndarray | None = None,
-           progress: bool = True) -> dict:
+           progress: bool = True, checkpoint: str | os.PathLike | None = None,
+           resume: bool = False) -> dict:
     """The experiment maximising the design's criterion (``opts.criterion``, or the bound of
     ``opts.target``): ``{"trajectory", "before",
-    "after", "after_repeats", "history", "feasibility", "wall_s"}`` (before/after: the
-    Cramér–Rao relative σ of every group for the whole experiment, at the starting and the
-    designed excitation; after_repeats: :func:`predicted_spread` of the designed one, or None).
+    "after", "after_repeats", "history", "feasibility", "wall_s", "resumed_from_iteration"}``
+    (before/after: the Cramér–Rao relative σ of every group for the whole experiment, at the
+    starting and the designed excitation; after_repeats: :func:`predicted_spread` of the
+    designed one, or None).
 
     ``given``: the Fisher matrix ``(P, P)`` at ``p`` of the recordings already made
     (:func:`recorded_information`), which the experiment's is added to: the criterion is that
     of their sum, ``F_given + F``, the information of identifying all of them together
-    (``robotau identify A.csv B.csv``); ``after_together`` is its bound."""
+    (``robotau identify A.csv B.csv``); ``after_together`` is its bound.
+
+    ``checkpoint``: a ``.npz`` file the optimisation's state is saved to after every iteration
+    (atomically); with ``resume`` the optimisation continues from it exactly, the same design
+    as an uninterrupted run. It must have been made with the same ``p``, ``opts`` and
+    ``given``."""
     opts = opts or DesignOptions()
     t0 = time.perf_counter()
+    fp = fingerprint(p, opts, given)
+    checkpoint = None if checkpoint is None else Path(checkpoint)
+    resume_from = _read_checkpoint(checkpoint, fp) if resume and checkpoint is not None else None
     period_n = int(round(opts.duration / opts.periods * opts.sample_rate)) + 1
     t_period = np.arange(period_n) / opts.sample_rate
     d = _Design(p, opts, t_period, given)
@@ -496,7 +575,8 @@ def design(p: Params, opts: DesignOptions | None = None, *, given: np.ndarray | 
     hist: list[dict] = []
     bar = progress_bar(opts.iterations, "design", enabled=progress)
     try:
-        best, feas = _adam(d, x, scale, opts, bar, hist, t0)
+        best, feas, resumed_at, elapsed0 = _adam(d, x, scale, opts, bar, hist, t0, checkpoint=checkpoint,
+                                                 fp=fp, resume_from=resume_from)
     finally:
         bar.close()
     if best is None:
@@ -540,7 +620,8 @@ def design(p: Params, opts: DesignOptions | None = None, *, given: np.ndarray | 
             "outputs": np.asarray(y1), "t": np.asarray(t_all), "sigma": np.asarray(d.sigma),
             "n_sub": d.n_sub, "integration": {"optimised_substeps_per_sample": n_opt,
                                               "substeps_per_sample": d.n_sub, "step_doubling": checks},
-            "wall_s": time.perf_counter() - t0, "options": opts}
+            "wall_s": elapsed0 + time.perf_counter() - t0, "resumed_from_iteration": resumed_at,
+            "options": opts}
 
 
 __all__ = ["CRITERIA", "COUNT_WIDTH", "DesignOptions", "design", "information", "predicted_spread", "quantization_drift",

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import lm, parallel
-from .io import DataError, load_checkpoint, save_checkpoint
+from .io import DataError, load_checkpoint, restore_tree, save_checkpoint, tree_arrays
 from .progress import log, progress_bar
 
 BIG_RESIDUAL = float("inf")  # residual of a failed solve: LM rejects the step
@@ -36,20 +36,6 @@ DTOL = 0.005                 # or: Gauss–Newton decrement below DTOL·σ̂², 
 OPTAX_MIN_ITER = 50
 CHECKPOINT_KEYS = ("Z", "n_state", "iteration", "hist_loss", "hist_z", "done_at", "elapsed",
                    "fingerprint")
-
-
-def _leaves(tree) -> list[np.ndarray]:
-    return [np.asarray(x) for x in jax.tree_util.tree_leaves(eqx.filter(tree, eqx.is_array))]
-
-
-def _restore(fresh, leaves: list[np.ndarray]):
-    dyn, static = eqx.partition(fresh, eqx.is_array)
-    old = jax.tree_util.tree_leaves(dyn)
-    if len(old) != len(leaves) or any(o.shape != l.shape for o, l in zip(old, leaves)):
-        raise ValueError("checkpoint does not match this solver state")
-    dyn = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(dyn),
-                                       [jnp.asarray(l, dtype=o.dtype) for o, l in zip(old, leaves)])
-    return eqx.combine(dyn, static)
 
 
 def compiled_solver(problem, optimizer: str, lr: float,
@@ -271,10 +257,7 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
         if any(k not in ck for k in state_keys):
             raise DataError(f"{checkpoint}: the checkpoint is incomplete (solver state); delete it "
                             "to start over, or run without --resume")
-        try:
-            state = _restore(fresh, [ck[k] for k in state_keys])
-        except ValueError as e:
-            raise DataError(f"{checkpoint}: {e}; delete it to start over, or run without --resume") from None
+        state = restore_tree(fresh, [ck[k] for k in state_keys], checkpoint)
         it0 = int(ck["iteration"])
         hist_loss = list(ck["hist_loss"])
         hist_z = list(ck["hist_z"])
@@ -305,7 +288,7 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
             done_at = np.where((done_at < 0) & done, it, done_at)
             hist_z.append(np.asarray(Z))
             if checkpoint is not None:
-                leaves = _leaves(state)
+                leaves = tree_arrays(state)
                 save_checkpoint(
                     checkpoint, Z=np.asarray(Z), n_state=len(leaves), iteration=it,
                     hist_loss=np.asarray(hist_loss), hist_z=np.asarray(hist_z), done_at=done_at,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -130,6 +131,7 @@ def test_design_record_replay_and_its_gradient(tmp_path, run_cli):
                     "--periods", "1", "--iterations", "2", "--harmonics", "2", "--out", str(exc),
                     "--plot", str(tmp_path / "exc.png"), "--no-progress", "--repeats", "0", "--given", str(shipped))
     assert rc == 0, d
+    assert not Path(str(exc) + ".ckpt.npz").exists()       # the finished design's checkpoint is gone
     side = json.loads(exc.with_suffix(".json").read_text())
     # --given: the bound of both together beside the experiment's own, below it for every group
     assert side["given"] == [{"recording": str(shipped), "recording_fingerprint": load_recording(shipped).fingerprint()}]
@@ -545,3 +547,47 @@ def test_the_bound_is_computed_with_integration_steps_it_does_not_depend_on():
     near = finer <= STEP_CHECK_REACH * 0.02
     assert near.sum() >= 10
     np.testing.assert_allclose(accepted[near], finer[near], rtol=2 * STEP_CHECK_RTOL)
+
+
+def test_an_interrupted_design_resumes_to_the_same_experiment(tmp_path, monkeypatch):
+    """The checkpoint a design leaves when Ctrl-C stops it at the progress bar after 2 of 4
+    iterations (it is saved before the bar moves), resumed: the same experiment, bound and
+    history as the design run through; a checkpoint of another design or one that cannot be
+    read is refused, naming it."""
+    import shutil
+
+    from identification import io, optimal_design
+    from identification.optimal_design import DesignOptions, design
+    from robotau_jax.params import load_params
+
+    p = load_params(TRUTH)
+    opts = DesignOptions(duration=0.5, periods=1, n_harmonics=2, iterations=4, repeats=0)
+    ck, at2 = tmp_path / "exc.csv.ckpt.npz", tmp_path / "at2.ckpt.npz"
+    real_bar = optimal_design.progress_bar
+
+    def bar_keeping_the_second_checkpoint(*a, **k):
+        bar, done = real_bar(*a, **k), []
+
+        def update(n=1):
+            done.append(n)
+            if sum(done) == 2:          # where Ctrl-C would raise KeyboardInterrupt
+                shutil.copy(ck, at2)
+        bar.update = update
+        return bar
+
+    monkeypatch.setattr(optimal_design, "progress_bar", bar_keeping_the_second_checkpoint)
+    whole = design(p, opts, progress=False, checkpoint=ck)
+    monkeypatch.setattr(optimal_design, "progress_bar", real_bar)
+    assert int(np.load(at2)["iteration"]) == 2
+    again = design(p, opts, progress=False, checkpoint=at2, resume=True)
+    np.testing.assert_array_equal(again["after"], whole["after"])
+    np.testing.assert_array_equal(again["trajectory"].a, whole["trajectory"].a)
+    np.testing.assert_array_equal(again["experiment"].voltage.amplitudes, whole["experiment"].voltage.amplitudes)
+    drop = lambda h: [{k: v for k, v in e.items() if k != "elapsed_s"} for e in h]   # noqa: E731
+    assert len(whole["history"]) == 4 and drop(again["history"]) == drop(whole["history"])
+
+    with pytest.raises(ValueError, match="at2.ckpt.npz: checkpoint belongs to a different design"):
+        design(p, dataclasses.replace(opts, seed=1), progress=False, checkpoint=at2, resume=True)
+    at2.write_bytes(b"not a checkpoint")
+    with pytest.raises(io.DataError, match="at2.ckpt.npz: the checkpoint is unreadable"):
+        design(p, opts, progress=False, checkpoint=at2, resume=True)

@@ -66,6 +66,8 @@ def register(subparsers, parent):
                         "`robotau identify REC.csv ... NEW.csv` fits them all); the sidecar also "
                         "gives the bound of all of them together")
     p.add_argument("--seed", type=O.integer, default=0)
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted design from EXC.csv.ckpt.npz (saved every iteration)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_design)
 
@@ -74,6 +76,7 @@ def cmd_design(args):
     from robotau_jax.params import load_params
 
     from identification.experiment import save_experiment
+    from identification.io import check_outputs
     from identification.optimal_design import DesignOptions, design, recorded_information
     from identification.plots import plot_experiment
     from identification.synthesis import RecordOptions
@@ -94,19 +97,24 @@ def cmd_design(args):
                          record=RecordOptions(motor_counts_per_rev=args.motor_counts),
                          highpass_hz=args.highpass)
     given, protect = None, [args.params]
+    ck = Path(str(args.out) + ".ckpt.npz")
     if args.given:
         from identification.recording import load_recording
 
         recs = [load_recording(g) for g in args.given]
         protect += [x for r in recs for x in (r.path, r.sidecar)]
+    check_outputs([ck], protect)
+    if args.given:
         given = recorded_information(recs, p, highpass_hz=args.highpass)
-    res = design(p, opts, given=given, progress=not (args.no_progress or getattr(args, "json", False)))
+    res = design(p, opts, given=given, progress=not (args.no_progress or getattr(args, "json", False)),
+                 checkpoint=ck, resume=args.resume)
     if args.given:
         res["given_recordings"] = [{"recording": str(r.path), "recording_fingerprint": r.fingerprint()}
                                    for r in recs]
     if args.plot:
         plot_experiment(args.plot, res)
     csv, side = save_experiment(args.out, res, protect=protect)
+    ck.unlink(missing_ok=True)              # the experiment on disk is the finished design
     import numpy as np
 
     from identification.experiment import TARGET_REL_STD
