@@ -58,11 +58,12 @@ TIMEOUT = 300.0
 FAST_S = 10.0                       # "fails within a few seconds" (JAX import included)
 CKPT = "R.json.ckpt.npz"            # identify --out R.json checkpoints here
 DES_CKPT = "E.csv.ckpt.npz"         # design --out E.csv checkpoints here
+SW_CKPT = "W.csv.ckpt.npz"          # sweep --out W.csv checkpoints here
 
 CLASSES = {
     "1": "an output equal to another output or to an input (also through a symlink)",
     "2": "file-system faults",
-    "3": "checkpoints of identify --resume and design --resume",
+    "3": "checkpoints of identify, design and sweep --resume",
     "4": "valid JSON of the wrong shape",
     "5": "non-finite or out-of-range numbers",
     "6": "options that can be checked up front (timed)",
@@ -189,9 +190,16 @@ def _design_run_args(out: str = "E.csv") -> list[str]:
             "--no-progress", "--out", out]
 
 
+def _sweep_run_args(out: str = "W.csv") -> list[str]:
+    # long enough (some 20 s) for its first checkpoint, written after 10 s of members
+    return ["sweep", "--step", "vertical=10", "--param", "KT2v=1e4:2e4:1500", "--t-final", "0.5",
+            "--chunk", "4", "--no-progress", "--out", out]
+
+
 # what makes a genuine checkpoint: the files the run needs, its arguments, where it checkpoints
 _CKPT_RUNS = {"identify": (lambda d: REC()(d), _interrupt_run_args, CKPT),
-              "design": (lambda d: PARAMS()(d), _design_run_args, DES_CKPT)}
+              "design": (lambda d: PARAMS()(d), _design_run_args, DES_CKPT),
+              "sweep": (lambda d: None, _sweep_run_args, SW_CKPT)}
 
 
 def real_checkpoint(run: str = "identify") -> bytes | None:
@@ -344,6 +352,16 @@ def _design_resumed(d: Path) -> str | None:
         return f"{DES_CKPT} left after the design was written"
     it = side.get("resumed_from_iteration")
     return None if isinstance(it, int) and it > 0 else f"E.json says resumed_from_iteration = {it!r}"
+
+
+def _sweep_resumed(d: Path) -> str | None:
+    try:
+        rows = (d / "W.csv").read_text().strip().splitlines()
+    except OSError:
+        return "no readable W.csv"
+    if (d / SW_CKPT).exists():
+        return f"{SW_CKPT} left after the table was written"
+    return None if len(rows) == 1501 else f"W.csv has {len(rows) - 1} members, expected 1500"
 
 
 def _sidecar_edit(**kv):
@@ -633,6 +651,28 @@ def cases() -> list[Case]:
           CKPT_FILE("real", DES_CKPT), culprit=(DES_CKPT,), max_wall=FAST_S))
     add(C(k, "design --resume with no checkpoint (must say so and run)", DRUN + " --resume --json", P,
           expect="ok", stderr_has="no checkpoint", modes={"E.csv": None}))
+    # sweep: the finished members
+    WRUN = shlex.join(_sweep_run_args())
+    add(C(k, "sweep: Ctrl-C after the first checkpoint (a previous W.csv exists)", WRUN + " --json",
+          PRIOR("W.csv"), interrupt=SW_CKPT, expect="any", after=_stash_checkpoint("sweep"),
+          note="SIGINT once W.csv.ckpt.npz appears; exit 130 expected, W.csv kept"))
+    add(C(k, "sweep --resume from the genuine checkpoint of that run", WRUN + " --resume --json",
+          CKPT_FILE("real", SW_CKPT, "sweep"), expect="ok", may_delete=(SW_CKPT,),
+          modes={"W.csv": None}, verify=_sweep_resumed, note="continues the interrupted run"))
+    add(C(k, "sweep --resume, checkpoint empty", WRUN + " --resume --json",
+          CKPT_FILE("empty", SW_CKPT, "sweep"), culprit=(SW_CKPT,), max_wall=FAST_S))
+    add(C(k, "sweep --resume, checkpoint truncated", WRUN + " --resume --json",
+          CKPT_FILE("truncated", SW_CKPT, "sweep"), culprit=(SW_CKPT,), max_wall=FAST_S))
+    add(C(k, "sweep --resume, checkpoint without 'fingerprint'", WRUN + " --resume --json",
+          CKPT_FILE("missing-key", SW_CKPT, "sweep"), culprit=(SW_CKPT,), max_wall=FAST_S))
+    add(C(k, "sweep --resume, checkpoint of a different sweep (--t-final 0.4)",
+          WRUN.replace("--t-final 0.5", "--t-final 0.4") + " --resume --json",
+          CKPT_FILE("real", SW_CKPT, "sweep"), culprit=(SW_CKPT, "different sweep"), max_wall=FAST_S))
+    add(C(k, "sweep --resume, checkpoint identify's (not a sweep's)", WRUN + " --resume --json",
+          CKPT_FILE("real", SW_CKPT), culprit=(SW_CKPT,), max_wall=FAST_S))
+    add(C(k, "sweep --resume with --coordinator (several processes keep no checkpoint)",
+          WRUN + " --resume --coordinator 127.0.0.1:1 --num-processes 2 --process-id 0 --json",
+          culprit=("--resume", "--coordinator"), max_wall=FAST_S))
 
     # 4 -------------------------------------------------------------------------------------
     k = "4"

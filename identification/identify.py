@@ -230,7 +230,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         fine["n"] = steps.fine(z, "window's combination")
         return Problem(r, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=fine["n"])
 
-    window, early = None, []
+    window = None
     if window_s is not None:
         if n_starts < 2 or optimizer != "lm":
             raise ValueError("identify: a window start needs at least two starts (--starts) and "
@@ -244,11 +244,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         log(_window_summary(window))
         if window["above_noise"]:
             # said now: the whole recording's fit from here can take many slow iterations
-            early.append("window start: " + ", ".join(f"drive {d}'s signals {x:.0f}" for d, x in window["above_noise"].items())
-                         + " standard deviations above their noise at the best of every window fit: the whole "
-                         "recording is fitted from outside that drive's basin and may end in another local "
-                         "minimum (more --starts, or an --init closer to the arm)")
-            log(f"warning: {early[-1]}")
+            log(f"warning: {window_warning(window['above_noise'])}")
         Z0 = z[None]
         if stepped:
             prob = steps(fine["n"] if "n" in fine else steps.fine(z, "window's estimate"))
@@ -268,7 +264,12 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         (prob,), run, _ = refine_at_estimate([steps], [prob], lambda probs: probs[0], run, AT_ESTIMATE,
                                              max_iter=max_iter, progress=progress, callback=callback)
     result = finish(prob, run, Z0, optimizer=optimizer, t_start=t_start, repeats=repeats, seed=seed)
-    result["warnings"] = early + result["warnings"]
+    if window and window["above_noise"]:
+        w = window_warning(window["above_noise"], result["fit"].get("drives"))
+        if w is None:
+            log("window start: the whole recording's fit ends within the noise on drive(s) "
+                + ", ".join(window["above_noise"]))
+        result["warnings"] = ([] if w is None else [w]) + result["warnings"]
     result["integration"] = {"method": "adaptive" if prob.adaptive else "rk4 fixed steps",
                              "substeps_per_sample": prob.n_sub, "step_doubling": checks}
     if checks and checks[-1]["doubling_error"] > STEP_CHECK_COST:
@@ -578,6 +579,23 @@ def drive_levels(groups, signals, r: np.ndarray) -> dict:
     leaves within a few of zero (½Σr² of n unit normals has mean n/2 and variance n/2)."""
     return {d: (math.sqrt(2 * c[0] / n), (c[0] - n / 2) / math.sqrt(n / 2))
             for d, (c, n) in drive_costs(groups, signals, np.asarray(r).reshape(1, -1)).items()}
+
+
+def window_warning(above_noise: dict, levels: dict | None = None) -> str | None:
+    """The warning for drives whose signals every window fit left ``above_noise``
+    (``{drive: standard deviations above the noise}``): the whole recording is fitted from
+    outside their basin. Given the whole recording's fit's ``levels`` (``fit.drives`` of a
+    result), None where that fit ends within the noise (:data:`DRIVE_EXCESS_WARN`) on every
+    such drive: the fit answered it."""
+    if not above_noise:
+        return None
+    if levels is not None and all((levels.get(d) or {}).get("excess_sd") is not None
+                                  and levels[d]["excess_sd"] <= DRIVE_EXCESS_WARN for d in above_noise):
+        return None
+    return ("window start: " + ", ".join(f"drive {d}'s signals {x:.0f}" for d, x in above_noise.items())
+            + " standard deviations above their noise at the best of every window fit: the whole "
+            "recording is fitted from outside that drive's basin and may end in another local "
+            "minimum (more --starts, or an --init closer to the arm)")
 
 
 def fit_warnings(sigma_hat: float, per_signal: dict, final_costs, best: int,

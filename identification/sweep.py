@@ -31,9 +31,12 @@ starts from the plant's static equilibrium under gravity
 from __future__ import annotations
 
 import math
+import os
 import re
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -50,7 +53,8 @@ from robotau_jax.params import PARAM_NAMES, Params
 from robotau_jax.references import CosineReference, StepReference
 from robotau_jax.simulate import simulate
 
-from .progress import progress_bar as _bar
+from .io import DataError, load_checkpoint, save_checkpoint
+from .progress import log, progress_bar as _bar
 
 BATCH_AXIS = "batch"
 MAX_MEMBERS = 1_000_000     # parameter sets in one sweep (a grid or random draws)
@@ -205,14 +209,43 @@ def _to_host(x) -> np.ndarray:
     return np.asarray(x)
 
 
+SAVE_EVERY_S = 10.0         # a sweep's checkpoint (every finished member) is rewritten at most this often
+CHECKPOINT_KEYS = ("fingerprint", "done", "names")
+
+
+def _resumed(checkpoint: Path, fp: str, total: int, chunk: int) -> tuple[int, dict | None]:
+    """The members a sweep's checkpoint holds and their outputs, refused (naming it) where it
+    belongs to another sweep or does not hold whole chunks of this one."""
+    how = "delete it to start over, or run without --resume"
+    if not checkpoint.is_file():
+        log(f"no checkpoint {checkpoint} to resume from: starting from the beginning")
+        return 0, None
+    ck = load_checkpoint(checkpoint, CHECKPOINT_KEYS)
+    if str(ck["fingerprint"]) != fp:
+        raise ValueError(f"{checkpoint}: checkpoint belongs to a different sweep (parameters, members, "
+                         "options or devices differ); delete it or drop --resume")
+    done, names = int(ck["done"]), [str(n) for n in np.atleast_1d(ck["names"])]
+    if not (0 < done <= total and (done % chunk == 0 or done == total)) or any(
+            np.shape(ck.get(f"out_{n}")) != (done,) for n in names):
+        raise DataError(f"{checkpoint}: the checkpoint is incomplete (members); {how}")
+    return done, {n: ck[f"out_{n}"] for n in names}
+
+
 def evaluate(member_fn: Callable[[Params], dict], batched: Params, *, chunk_size: int = 64,
              devices=None, progress: Callable[[int, int], None] | None = None,
-             compiled=None) -> dict[str, np.ndarray]:
+             compiled=None, checkpoint: str | os.PathLike | None = None, resume: bool = False,
+             fingerprint: str = "") -> dict[str, np.ndarray]:
     """Evaluate ``member_fn`` on every member of ``batched`` (leaves of shape ``(B,)``).
 
     Chunks of ``chunk_size`` members (rounded up to a multiple of the device count, and down to
     the batch when it is smaller) are sharded over ``devices``; the jitted function is compiled
     once. ``progress(done, total)`` is called after each chunk. Returns ``{name: (B,) array}``.
+
+    ``checkpoint``: a ``.npz`` holding every finished member's outputs, rewritten at most every
+    :data:`SAVE_EVERY_S` seconds and when the loop is interrupted (Ctrl-C); with ``resume`` the
+    sweep continues after the members it holds, with the same results as a run through.
+    ``fingerprint`` names what the members are (the caller's table and options); a
+    checkpoint of another sweep is refused. One process only: a multi-host sweep keeps none.
     """
     mesh = make_mesh(devices)
     n_dev = mesh.devices.size
@@ -222,17 +255,42 @@ def evaluate(member_fn: Callable[[Params], dict], batched: Params, *, chunk_size
     fn = batched_function(member_fn, mesh) if compiled is None else compiled
     sharding = NamedSharding(mesh, P(BATCH_AXIS))
     host = jax.tree.map(np.asarray, batched)
+    checkpoint = None if checkpoint is None or jax.process_count() > 1 else Path(checkpoint)
+    fp = f"{fingerprint}:{total}:{chunk}:{n_dev}"
     outs: list[dict] = []
-    for start in range(0, total, chunk):
-        stop = min(start + chunk, total)
-        idx = np.arange(start, start + chunk)
-        idx = np.minimum(idx, stop - 1)          # pad with copies of the last member
-        part = jax.tree.map(lambda a: _global_array(a[idx], sharding), host)
-        res = fn(part)
-        res = jax.tree.map(_to_host, res)
-        outs.append({k: v[: stop - start] for k, v in res.items()})
-        if progress is not None:
-            progress(stop, total)
+    first = 0
+    if resume and checkpoint is not None:
+        first, held = _resumed(checkpoint, fp, total, chunk)
+        if held is not None:
+            outs.append(held)
+            if progress is not None:
+                progress(first, total)
+
+    def save(done: int) -> None:
+        if checkpoint is not None and done > 0:
+            names = list(outs[0])
+            save_checkpoint(checkpoint, fingerprint=fp, done=done, names=np.asarray(names),
+                            **{f"out_{n}": np.concatenate([o[n] for o in outs]) for n in names})
+
+    done, saved_at = first, time.monotonic()
+    try:
+        for start in range(first, total, chunk):
+            stop = min(start + chunk, total)
+            idx = np.arange(start, start + chunk)
+            idx = np.minimum(idx, stop - 1)          # pad with copies of the last member
+            part = jax.tree.map(lambda a: _global_array(a[idx], sharding), host)
+            res = fn(part)
+            res = jax.tree.map(_to_host, res)
+            outs.append({k: v[: stop - start] for k, v in res.items()})
+            done = stop
+            if stop < total and time.monotonic() - saved_at >= SAVE_EVERY_S:
+                save(done)
+                saved_at = time.monotonic()
+            if progress is not None:
+                progress(stop, total)
+    except KeyboardInterrupt:
+        save(done)                                   # every member finished so far
+        raise
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 

@@ -80,6 +80,19 @@ def test_fit_warnings_name_the_loud_signal_and_the_worse_start():
     assert any("start 1" in x and "local minimum" in x for x in w)
 
 
+def test_the_window_warning_stands_only_where_the_whole_fit_leaves_its_drive_above_the_noise():
+    from identification.identify import DRIVE_EXCESS_WARN, window_warning
+
+    above = {"b": 5.6, "v": 14.4}
+    live = window_warning(above)
+    assert "drive b's signals 6, drive v's signals 14" in live and "another local minimum" in live
+    within = {"b": {"excess_sd": -1.5}, "h": {"excess_sd": 9.0}, "v": {"excess_sd": DRIVE_EXCESS_WARN}}
+    assert window_warning(above, within) is None           # drive h was not the window's concern
+    assert window_warning(above, {**within, "v": {"excess_sd": DRIVE_EXCESS_WARN + 0.1}}) == live
+    assert window_warning(above, {"b": {"excess_sd": -1.5}}) == live    # v's level unknown
+    assert window_warning({}) is None and window_warning({}, within) is None
+
+
 def _with_sidecar(tmp_path, change):
     src = json.loads(SHIPPED.with_suffix(".json").read_text())
     change(src)

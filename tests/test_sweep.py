@@ -96,6 +96,40 @@ def test_diverging_member_is_marked(step_case):
     assert np.isfinite(res["ise"][0]) and np.isfinite(res["ise"][2])
 
 
+def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path):
+    """Ctrl-C after two of three chunks keeps their members in the checkpoint; resumed, only the
+    last chunk is computed and the table is the one a sweep run through gives; a checkpoint of
+    another sweep, or one that cannot be read, is refused naming it."""
+    from identification.io import DataError
+
+    fn = S.pid_step_member(MODEL, TS, "vertical", 0.01, max_steps=4000)
+    values = {"KT2v": np.linspace(1e4, 5e4, 5), "c3v": np.linspace(0.3, 0.8, 5)}
+    batched = S.stack_params(preset(), values)
+    compiled = S.batched_function(fn, S.make_mesh())
+    kw = dict(chunk_size=2, compiled=compiled)
+    whole = S.evaluate(fn, batched, **kw)
+    ck = tmp_path / "w.csv.ckpt.npz"
+
+    def ctrl_c_after_two_chunks(done, total):
+        if done >= 4:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        S.evaluate(fn, batched, checkpoint=ck, fingerprint="f", progress=ctrl_c_after_two_chunks, **kw)
+    assert int(np.load(ck)["done"]) == 4
+    seen: list[int] = []
+    again = S.evaluate(fn, batched, checkpoint=ck, resume=True, fingerprint="f",
+                       progress=lambda done, total: seen.append(done), **kw)
+    assert seen == [4, 5]                   # the members held, then the last chunk only
+    assert set(again) == set(whole)
+    for k in whole:
+        np.testing.assert_array_equal(again[k], whole[k], err_msg=k)
+    with pytest.raises(ValueError, match="w.csv.ckpt.npz: checkpoint belongs to a different sweep"):
+        S.evaluate(fn, batched, checkpoint=ck, resume=True, fingerprint="g", **kw)
+    ck.write_bytes(b"not a checkpoint")
+    with pytest.raises(DataError, match="w.csv.ckpt.npz: the checkpoint is unreadable"):
+        S.evaluate(fn, batched, checkpoint=ck, resume=True, fingerprint="f", **kw)
+
+
 def test_two_devices_equal_one():
     script = textwrap.dedent("""
         import json, numpy as np, jax
@@ -160,6 +194,7 @@ def test_cli_sweep_heatmap(tmp_path):
     assert [float(r["ok"]) for r in rows] == [1, 1, 1, 1]
     assert all(np.isfinite(float(r["ise"])) for r in rows)
     assert png.stat().st_size > 1000
+    assert not Path(str(out) + ".ckpt.npz").exists()        # the finished sweep's checkpoint is gone
 
 
 def test_cli_errors(tmp_path):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -53,6 +54,9 @@ def register(subparsers, parent) -> None:
     p.add_argument("--plot", metavar="F.png", help="heat map (two parameters) or metric plot")
     p.add_argument("--metric", help="metric to plot (default the first)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted sweep from F.csv.ckpt.npz (every finished member; "
+                        "one process only)")
     p.add_argument("--coordinator", metavar="HOST:PORT",
                    help="multi-host: jax.distributed coordinator (with --num-processes/--process-id)")
     p.add_argument("--num-processes", type=O.count)
@@ -137,11 +141,31 @@ def _member_fn(args, model):
     return S.pid_step_member(model, ts, j, delta, max_steps=args.max_steps, **gains), "pid-step"
 
 
+def _fingerprint(args, base, values) -> str:
+    """What a sweep's checkpoint must have been made from: the members (base parameters and
+    table), what each simulates and scores, and the voltages of --input."""
+    import hashlib
+    import json
+
+    h = hashlib.sha256()
+    h.update(json.dumps({k: float(v) for k, v in base.to_dict().items()}, sort_keys=True).encode())
+    for k in sorted(values):
+        h.update(k.encode() + np.ascontiguousarray(values[k], dtype=np.float64).tobytes())
+    keys = ("model", "input", "step", "controller", "ref", "kp", "ki", "kd", "t_final", "rate",
+            "max_steps", "chunk")
+    h.update(json.dumps({k: getattr(args, k) for k in keys}, sort_keys=True, default=str).encode())
+    if args.input:
+        h.update(Path(args.input).read_bytes())
+    return h.hexdigest()[:16]
+
+
 def run_sweep(args) -> int:
     import contextlib
 
     if args.coordinator and (args.num_processes is None or args.process_id is None):
         raise CLIError("--coordinator needs --num-processes and --process-id")
+    if args.coordinator and args.resume:
+        raise CLIError("--resume with --coordinator: a sweep over several processes keeps no checkpoint")
     # the collectives' C++ library prints on the process's stdout: keep stdout for our JSON
     with _StdoutToStderr() if args.coordinator else contextlib.nullcontext():
         obj, text = _sweep(args)
@@ -173,7 +197,7 @@ def _sweep(args) -> tuple[dict, str]:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
     from identification import sweep as S
-    from identification.io import write_table
+    from identification.io import check_outputs, write_table
     from robotau_jax.models import get_model
     from robotau_jax.params import load_params, preset, validate
 
@@ -191,7 +215,10 @@ def _sweep(args) -> tuple[dict, str]:
             raise CLIError(f"--metric {args.metric!r}: not a metric of this sweep; one of {names}")
     main = jax.process_index() == 0
     progress = None if (args.no_progress or not main) else S.progress_bar("robotau sweep")
-    res = S.evaluate(fn, batched, chunk_size=args.chunk, progress=progress)
+    ck = Path(str(args.out) + ".ckpt.npz")
+    check_outputs([ck], [args.input, args.params])
+    res = S.evaluate(fn, batched, chunk_size=args.chunk, progress=progress, checkpoint=ck,
+                     resume=args.resume, fingerprint=_fingerprint(args, base, values))
 
     columns = {"index": np.arange(total)}
     columns.update({k: np.asarray(v) for k, v in values.items()})
@@ -205,6 +232,7 @@ def _sweep(args) -> tuple[dict, str]:
     if main:
         protect = [args.input] if args.input else []
         write_table(args.out, columns, protect=protect)
+        ck.unlink(missing_ok=True)          # the table on disk is the finished sweep
         if args.plot:
             metric = args.metric or metric_names[0]
             if metric not in res:
