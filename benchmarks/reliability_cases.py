@@ -191,9 +191,10 @@ def _design_run_args(out: str = "E.csv") -> list[str]:
 
 
 def _sweep_run_args(out: str = "W.csv") -> list[str]:
-    # long enough (some 20 s) for its first checkpoint, written after 10 s of members
-    return ["sweep", "--step", "vertical=10", "--param", "KT2v=1e4:2e4:1500", "--t-final", "0.5",
-            "--chunk", "4", "--no-progress", "--out", out]
+    # 12 000 members: some 30 s on a fast 2-core machine, so that its first checkpoint (written
+    # after 10 s of members) comes well before the end
+    return ["sweep", "--step", "vertical=10", "--param", "KT2v=1e4:2e4:1500", "--param", "c3v=1:3:8",
+            "--t-final", "0.5", "--chunk", "4", "--no-progress", "--out", out]
 
 
 # what makes a genuine checkpoint: the files the run needs, its arguments, where it checkpoints
@@ -203,9 +204,9 @@ _CKPT_RUNS = {"identify": (lambda d: REC()(d), _interrupt_run_args, CKPT),
 
 
 def real_checkpoint(run: str = "identify") -> bytes | None:
-    """A genuine checkpoint of ``identify rec.csv --out R.json --starts 1 ...`` (or of ``design
-    --out E.csv ...``): made by the Ctrl-C case (or here, the same way, when that case was not
-    run)."""
+    """A genuine checkpoint of ``run`` (``_CKPT_RUNS``: ``identify rec.csv --out R.json
+    --starts 1 ...``, ``design --out E.csv ...`` or ``sweep --out W.csv ...``): made by its
+    Ctrl-C case (or here, the same way, when that case was not run)."""
     if run not in _CKPT_CACHE:
         setup, args, name = _CKPT_RUNS[run]
         with tempfile.TemporaryDirectory(prefix="robotau-ckpt-") as tmp:
@@ -361,7 +362,8 @@ def _sweep_resumed(d: Path) -> str | None:
         return "no readable W.csv"
     if (d / SW_CKPT).exists():
         return f"{SW_CKPT} left after the table was written"
-    return None if len(rows) == 1501 else f"W.csv has {len(rows) - 1} members, expected 1500"
+    members = 1500 * 8      # the grid of _sweep_run_args
+    return None if len(rows) == members + 1 else f"W.csv has {len(rows) - 1} members, expected {members}"
 
 
 def _sidecar_edit(**kv):

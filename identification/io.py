@@ -20,6 +20,8 @@ import numpy as np
 
 from robotau_jax._io import atomic_replace, atomic_write_text, unique_keys
 
+from .progress import log
+
 PathLike = str | os.PathLike
 
 
@@ -232,6 +234,20 @@ def load_checkpoint(path: Path, required: Sequence[str] = ()) -> dict:
     if missing:
         raise DataError(f"{path}: the checkpoint is incomplete (no {missing}); {how}")
     return out
+
+
+def resume_checkpoint(path: Path | None, fingerprint: str, required: Sequence[str],
+                      differs: str) -> dict | None:
+    """The arrays of the checkpoint a ``--resume`` continues from (:func:`load_checkpoint`), or
+    None, said so, where there is none; one made by another run (its ``fingerprint`` differs)
+    is refused, ``differs`` saying what such a run is ("design (parameters, options … differ)")."""
+    if path is None or not path.is_file():
+        log(f"no checkpoint {path} to resume from: starting from the beginning")
+        return None
+    ck = load_checkpoint(path, required)
+    if str(ck["fingerprint"]) != fingerprint:
+        raise ValueError(f"{path}: checkpoint belongs to a different {differs}; delete it or drop --resume")
+    return ck
 
 
 def tree_arrays(tree) -> list[np.ndarray]:

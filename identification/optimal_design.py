@@ -107,7 +107,7 @@ from robotau_jax.models import Lagrange
 from robotau_jax.params import Params
 
 from .experiment import TARGET_REL_STD, Experiment, Multisine, crb, multisine
-from .io import DataError, load_checkpoint, restore_tree, save_checkpoint, tree_arrays
+from .io import DataError, restore_tree, resume_checkpoint, save_checkpoint, tree_arrays
 from .parametrization import BASE_GROUPS_UNKNOWN, group_name, scale_groups
 from .progress import log, progress_bar
 from .recording import (OUTPUTS, Recording, controller_cycles, load_recording, noise_sigmas, refuse_copies,
@@ -453,13 +453,10 @@ def _read_checkpoint(path: Path, fp: str) -> dict | None:
     """The arrays of a design's checkpoint made with fingerprint ``fp``, checked before any work
     (None, said so, where there is none); one that cannot be read, is incomplete or belongs to
     another design is refused, naming it and how to go on."""
-    if not path.is_file():
-        log(f"no checkpoint {path} to resume from: starting from the beginning")
+    ck = resume_checkpoint(path, fp, CHECKPOINT_KEYS,
+                           "design (parameters, options or recordings given differ)")
+    if ck is None:
         return None
-    ck = load_checkpoint(path, CHECKPOINT_KEYS)
-    if str(ck["fingerprint"]) != fp:
-        raise ValueError(f"{path}: checkpoint belongs to a different design (parameters, options or "
-                         "recordings given differ); delete it or drop --resume")
     n_x, n_state = int(ck["n_x"]), int(ck["n_state"])
     keys = ([f"x{k}" for k in range(n_x)] + [f"s{k}" for k in range(n_state)]
             + ([f"b{k}" for k in range(n_x)] if bool(ck["has_best"]) else []))

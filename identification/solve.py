@@ -23,8 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import lm, parallel
-from .io import DataError, load_checkpoint, restore_tree, save_checkpoint, tree_arrays
-from .progress import log, progress_bar
+from .io import DataError, restore_tree, resume_checkpoint, save_checkpoint, tree_arrays
+from .progress import progress_bar
 
 BIG_RESIDUAL = float("inf")  # residual of a failed solve: LM rejects the step
 DEFAULT_MAX_ITER = 150       # starts off by ×3 converge in 26–52 iterations (docs/identification.md)
@@ -241,13 +241,9 @@ def run(problem, Z0: np.ndarray, *, optimizer: str, max_iter: int, lr: float, ch
     elapsed0 = 0.0
     resumed = False
     t0 = time.perf_counter()
-    if resume and (checkpoint is None or not checkpoint.is_file()):
-        log(f"no checkpoint {checkpoint} to resume from: starting from the beginning")
-    if resume and checkpoint is not None and checkpoint.is_file():
-        ck = load_checkpoint(checkpoint, CHECKPOINT_KEYS)
-        if str(ck["fingerprint"]) != fingerprint:
-            raise ValueError(f"{checkpoint}: checkpoint belongs to a different run (recording, "
-                             "parameters, options or starts differ); delete it or drop --resume")
+    ck = resume_checkpoint(checkpoint, fingerprint, CHECKPOINT_KEYS,
+                           "run (recording, parameters, options or starts differ)") if resume else None
+    if ck is not None:
         Z = jnp.asarray(ck["Z"])
         if Z.shape != Z0.shape:
             raise DataError(f"{checkpoint}: the checkpoint holds {Z.shape} start values, this run "

@@ -53,8 +53,8 @@ from robotau_jax.params import PARAM_NAMES, Params
 from robotau_jax.references import CosineReference, StepReference
 from robotau_jax.simulate import simulate
 
-from .io import DataError, load_checkpoint, save_checkpoint
-from .progress import log, progress_bar as _bar
+from .io import DataError, resume_checkpoint, save_checkpoint
+from .progress import progress_bar as _bar
 
 BATCH_AXIS = "batch"
 MAX_MEMBERS = 1_000_000     # parameter sets in one sweep (a grid or random draws)
@@ -216,18 +216,15 @@ CHECKPOINT_KEYS = ("fingerprint", "done", "names")
 def _resumed(checkpoint: Path, fp: str, total: int, chunk: int) -> tuple[int, dict | None]:
     """The members a sweep's checkpoint holds and their outputs, refused (naming it) where it
     belongs to another sweep or does not hold whole chunks of this one."""
-    how = "delete it to start over, or run without --resume"
-    if not checkpoint.is_file():
-        log(f"no checkpoint {checkpoint} to resume from: starting from the beginning")
+    ck = resume_checkpoint(checkpoint, fp, CHECKPOINT_KEYS,
+                           "sweep (parameters, members, options or devices differ)")
+    if ck is None:
         return 0, None
-    ck = load_checkpoint(checkpoint, CHECKPOINT_KEYS)
-    if str(ck["fingerprint"]) != fp:
-        raise ValueError(f"{checkpoint}: checkpoint belongs to a different sweep (parameters, members, "
-                         "options or devices differ); delete it or drop --resume")
     done, names = int(ck["done"]), [str(n) for n in np.atleast_1d(ck["names"])]
     if not (0 < done <= total and (done % chunk == 0 or done == total)) or any(
             np.shape(ck.get(f"out_{n}")) != (done,) for n in names):
-        raise DataError(f"{checkpoint}: the checkpoint is incomplete (members); {how}")
+        raise DataError(f"{checkpoint}: the checkpoint is incomplete (members); delete it to start "
+                        "over, or run without --resume")
     return done, {n: ck[f"out_{n}"] for n in names}
 
 
