@@ -59,11 +59,12 @@ FAST_S = 10.0                       # "fails within a few seconds" (JAX import i
 CKPT = "R.json.ckpt.npz"            # identify --out R.json checkpoints here
 DES_CKPT = "E.csv.ckpt.npz"         # design --out E.csv checkpoints here
 SW_CKPT = "W.csv.ckpt.npz"          # sweep --out W.csv checkpoints here
+TU_CKPT = "T.json.ckpt.npz"         # tune --out T.json checkpoints here
 
 CLASSES = {
     "1": "an output equal to another output or to an input (also through a symlink)",
     "2": "file-system faults",
-    "3": "checkpoints of identify, design and sweep --resume",
+    "3": "checkpoints of identify, design, sweep and tune --resume",
     "4": "valid JSON of the wrong shape",
     "5": "non-finite or out-of-range numbers",
     "6": "options that can be checked up front (timed)",
@@ -197,10 +198,16 @@ def _sweep_run_args(out: str = "W.csv") -> list[str]:
             "--t-final", "0.5", "--chunk", "4", "--no-progress", "--out", out]
 
 
+def _tune_run_args(out: str = "T.json") -> list[str]:
+    # its first checkpoint comes after the first iteration, the rest some 10 s later
+    return ["tune", "--steps", "200", "--out", out]
+
+
 # what makes a genuine checkpoint: the files the run needs, its arguments, where it checkpoints
 _CKPT_RUNS = {"identify": (lambda d: REC()(d), _interrupt_run_args, CKPT),
               "design": (lambda d: PARAMS()(d), _design_run_args, DES_CKPT),
-              "sweep": (lambda d: None, _sweep_run_args, SW_CKPT)}
+              "sweep": (lambda d: None, _sweep_run_args, SW_CKPT),
+              "tune": (lambda d: None, _tune_run_args, TU_CKPT)}
 
 
 def real_checkpoint(run: str = "identify") -> bytes | None:
@@ -353,6 +360,16 @@ def _design_resumed(d: Path) -> str | None:
         return f"{DES_CKPT} left after the design was written"
     it = side.get("resumed_from_iteration")
     return None if isinstance(it, int) and it > 0 else f"E.json says resumed_from_iteration = {it!r}"
+
+
+def _tune_resumed(d: Path) -> str | None:
+    try:
+        gains = json.loads((d / "T.json").read_text()).get("gains")
+    except (OSError, ValueError, AttributeError):
+        return "no readable T.json"
+    if (d / TU_CKPT).exists():
+        return f"{TU_CKPT} left after the result was written"
+    return None if isinstance(gains, dict) and gains else f"T.json holds no gains ({gains!r})"
 
 
 def _sweep_resumed(d: Path) -> str | None:
@@ -675,6 +692,32 @@ def cases() -> list[Case]:
     add(C(k, "sweep --resume with --coordinator (several processes keep no checkpoint)",
           WRUN + " --resume --coordinator 127.0.0.1:1 --num-processes 2 --process-id 0 --json",
           culprit=("--resume", "--coordinator"), max_wall=FAST_S))
+    # tune: the optimiser's state
+    TRUN = shlex.join(_tune_run_args())
+    add(C(k, "tune: Ctrl-C after the first checkpoint (a previous T.json exists)", TRUN + " --json",
+          PRIOR("T.json"), interrupt=TU_CKPT, expect="any", after=_stash_checkpoint("tune"),
+          note="SIGINT once T.json.ckpt.npz appears; exit 130 expected, T.json kept"))
+    add(C(k, "tune --resume from the genuine checkpoint of that run", TRUN + " --resume --json",
+          CKPT_FILE("real", TU_CKPT, "tune"), expect="ok", may_delete=(TU_CKPT,),
+          modes={"T.json": None}, stderr_has="resuming from", verify=_tune_resumed,
+          note="continues the interrupted run"))
+    add(C(k, "tune --resume, checkpoint empty", TRUN + " --resume --json",
+          CKPT_FILE("empty", TU_CKPT, "tune"), culprit=(TU_CKPT,), max_wall=FAST_S))
+    add(C(k, "tune --resume, checkpoint truncated", TRUN + " --resume --json",
+          CKPT_FILE("truncated", TU_CKPT, "tune"), culprit=(TU_CKPT,), max_wall=FAST_S))
+    add(C(k, "tune --resume, checkpoint without 'fingerprint'", TRUN + " --resume --json",
+          CKPT_FILE("missing-key", TU_CKPT, "tune"), culprit=(TU_CKPT,), max_wall=FAST_S))
+    add(C(k, "tune --resume, checkpoint without state s0", TRUN + " --resume --json",
+          CKPT_FILE("missing-state", TU_CKPT, "tune"), culprit=(TU_CKPT,), max_wall=FAST_S))
+    add(C(k, "tune --resume, checkpoint of a different tuning (--lr 0.1)",
+          TRUN + " --lr 0.1 --resume --json", CKPT_FILE("real", TU_CKPT, "tune"),
+          culprit=(TU_CKPT, "different tuning"), max_wall=FAST_S))
+    add(C(k, "tune --resume, checkpoint identify's (not a tuning's)", TRUN + " --resume --json",
+          CKPT_FILE("real", TU_CKPT), culprit=(TU_CKPT,), max_wall=FAST_S))
+    add(C(k, "tune --resume without --out", "tune --steps 2 --resume --json",
+          culprit=("--resume", "--out"), max_wall=FAST_S))
+    add(C(k, "tune --resume with no checkpoint (must say so and run)", "tune --steps 2 --out T.json --resume --json",
+          expect="ok", stderr_has="no checkpoint", modes={"T.json": None}))
 
     # 4 -------------------------------------------------------------------------------------
     k = "4"

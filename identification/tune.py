@@ -45,7 +45,11 @@ dynamics, the hold voltage).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
+import time
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -64,8 +68,9 @@ from robotau_jax.params import UNKNOWN_NAMES, Params, preset
 from robotau_jax.references import StepReference
 from robotau_jax.simulate import simulate
 
+from .io import DataError, restore_tree, resume_checkpoint, save_checkpoint, tree_arrays
 from .parametrization import from_signed_log, signed_log
-from .progress import progress_bar
+from .progress import log, progress_bar
 
 JOINT_NAMES = ("base", "horizontal", "vertical")
 Q0 = OPERATING_POINT
@@ -102,14 +107,19 @@ class StepProblem:
         return StepReference(self.q0, self.q1, 0.0)
 
 
+def step_targets(joint: str, step=None) -> tuple[np.ndarray, jnp.ndarray, jnp.ndarray]:
+    """The joints that step (a mask), where the arm rests (q0) and where the step ends (q1)."""
+    mask = joint_mask(joint)
+    step = np.asarray(STEP if step is None else step, float)
+    q0 = jnp.asarray(Q0, float)
+    return mask, q0, q0 + jnp.asarray(np.where(mask, step, 0.0))
+
+
 def make_problem(model_name="lagrange", joint="vertical", preset_name="thesis_tables",
                  step=None, t_end=T_END, n=N_SAMPLES, p: Params | None = None) -> StepProblem:
     p = preset(preset_name) if p is None else p
     model = get_model(model_name, voltage_limit=True)
-    mask = joint_mask(joint)
-    step = np.asarray(STEP if step is None else step, float)
-    q0 = jnp.asarray(Q0, float)
-    q1 = q0 + jnp.asarray(np.where(mask, step, 0.0))
+    mask, q0, q1 = step_targets(joint, step)
     y0, u_hold = static_equilibrium(model, p, q0)
     umax = np.asarray(voltage_limits(p))
     if np.any(np.abs(np.asarray(u_hold)) > umax):
@@ -295,12 +305,62 @@ def batch_equilibria(prob: StepProblem, plants: Params):
 
 
 # ---------------------------------------------------------------------------------------------
+CHECKPOINT_KEYS = ("fingerprint", "iteration", "n_theta", "n_state", "best_loss", "history")
+SAVE_EVERY_S = 1.0          # a tuning's checkpoint is rewritten at most this often (an iteration
+                            # can take 50 ms; saving each would cost a tenth of the run)
+
+
+def fingerprint(kind: str, model_name: str, p: Params, q0, q1, t_end: float, n: int,
+                **options) -> str:
+    """What a tuning's checkpoint must have been made from: the controller, the plant, the
+    step (from q0 to q1, ``n`` samples over ``t_end`` s) and every option of :func:`tune`
+    (``init``, the initial gains given, None for the default design's)."""
+    h = hashlib.sha256()
+    h.update(json.dumps({"kind": kind, "model": model_name,
+                         "p": {k: float(v) for k, v in p.to_dict().items()},
+                         "q0": np.asarray(q0, float).tolist(), "q1": np.asarray(q1, float).tolist(),
+                         "t_end": float(t_end), "n": int(n)}, sort_keys=True).encode())
+    h.update(json.dumps(options, sort_keys=True, default=lambda v: np.asarray(v).tolist()).encode())
+    return h.hexdigest()[:16]
+
+
+def read_checkpoint(path: Path, fp: str) -> dict | None:
+    """The arrays of a tuning's checkpoint made with fingerprint ``fp`` (None, said so, where
+    there is none); one that cannot be read, is incomplete or belongs to another tuning is
+    refused, naming it and how to go on."""
+    ck = resume_checkpoint(path, fp, CHECKPOINT_KEYS,
+                           "tuning (controller, plant, step or options differ)")
+    if ck is None:
+        return None
+    n_theta, n_state = int(ck["n_theta"]), int(ck["n_state"])
+    keys = ([f"x{k}" for k in range(n_theta)] + [f"b{k}" for k in range(n_theta)]
+            + [f"s{k}" for k in range(n_state)])
+    if any(k not in ck for k in keys) or np.ndim(ck["history"]) != 1 \
+            or len(ck["history"]) != int(ck["iteration"]):
+        raise DataError(f"{path}: the checkpoint is incomplete (tuning state); delete it to start "
+                        "over, or run without --resume")
+    return ck
+
+
 def tune(kind: str, prob: StepProblem, *, steps: int = 60, lr: float = 0.1, loss: str = "ise",
          robust: int = 0, spread: float = 0.3, seed: int = 0, init: dict | None = None,
-         clip: float | None = None, progress: bool = True):
+         clip: float | None = None, progress: bool = True, checkpoint: str | Path | None = None,
+         resume: bool = False):
     """Adam on the log-gains (``clip``: clip the gradient's global norm first,
     ``optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))``). Returns (best gains,
-    history of losses)."""
+    history of losses).
+
+    ``checkpoint``: a ``.npz`` file the loop's state (log-gains, Adam's moments, the best so
+    far, the history) is saved to after an iteration, atomically, at most every
+    :data:`SAVE_EVERY_S` seconds (the first iteration's always); with ``resume`` the loop
+    continues from it exactly, to the same gains an uninterrupted run ends with. A checkpoint
+    of another tuning (controller, plant, step or any option differs) is refused before any
+    work."""
+    checkpoint = None if checkpoint is None else Path(checkpoint)
+    fp = fingerprint(kind, prob.model_name, prob.p, prob.q0, prob.q1, prob.ts[-1], prob.ts.shape[0],
+                     steps=steps, lr=lr, loss=loss, robust=robust, spread=spread, seed=seed,
+                     clip=clip, init=init)
+    resume_from = read_checkpoint(checkpoint, fp) if resume and checkpoint is not None else None
     g0 = initial_gains(kind, prob.p, prob) if init is None else init
     g0 = {k: jnp.asarray(v, float) for k, v in g0.items()}
     free = free_masks(kind, g0, prob.mask)
@@ -337,15 +397,36 @@ def tune(kind: str, prob: StepProblem, *, steps: int = 60, lr: float = 0.1, loss
         return optax.apply_updates(th, upd), st
 
     best = (math.inf, theta)
-    history = []
+    history: list[float] = []
+    it0 = 0
+    if resume_from is not None:
+        ck, fresh = resume_from, theta
+        theta = restore_tree(fresh, [ck[f"x{k}"] for k in range(int(ck["n_theta"]))], checkpoint)
+        state = restore_tree(state, [ck[f"s{k}"] for k in range(int(ck["n_state"]))], checkpoint)
+        best = (float(ck["best_loss"]),
+                restore_tree(fresh, [ck[f"b{k}"] for k in range(int(ck["n_theta"]))], checkpoint))
+        history = [float(v) for v in ck["history"]]
+        it0 = int(ck["iteration"])
+        log(f"resuming from {checkpoint} at iteration {it0} of {steps}")
+    saved_at = -math.inf
     with progress_bar(steps, f"tune {kind}", enabled=progress) as bar:
-        for it in range(steps):
+        bar.update(it0)
+        for it in range(it0, steps):
             val, grad = vg(theta)
             val = float(val)
             history.append(val)
             if math.isfinite(val) and val < best[0]:
                 best = (val, theta)
-            bar.update(1)
-            bar.set_postfix_str(f"loss {val:.5g} (best {best[0]:.5g})")
             theta, state = update(theta, state, grad)
+            if checkpoint is not None and time.monotonic() - saved_at >= SAVE_EVERY_S:
+                saved_at = time.monotonic()
+                xs, ss, bs = tree_arrays(theta), tree_arrays(state), tree_arrays(best[1])
+                save_checkpoint(checkpoint, fingerprint=fp, iteration=it + 1, n_theta=len(xs),
+                                n_state=len(ss), best_loss=best[0],
+                                history=np.asarray(history, dtype=np.float64),
+                                **{f"x{k}": a for k, a in enumerate(xs)},
+                                **{f"s{k}": a for k, a in enumerate(ss)},
+                                **{f"b{k}": a for k, a in enumerate(bs)})
+            bar.update(1)               # where Ctrl-C stops the loop: after the checkpoint
+            bar.set_postfix_str(f"loss {val:.5g} (best {best[0]:.5g})")
     return from_signed_log(best[1], signs, g0, free), history

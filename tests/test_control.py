@@ -144,6 +144,47 @@ def test_few_adam_steps_reduce_loss(short_problem):
     assert min(hist[1:]) < hist[0]
 
 
+def test_an_interrupted_tuning_resumes_to_the_same_gains(short_problem, tmp_path, monkeypatch):
+    """The checkpoint a tuning leaves when Ctrl-C stops it at the progress bar after 2 of 4
+    iterations (it is saved before the bar moves), resumed: the same gains and losses as the
+    tuning run through; a checkpoint of another tuning or one that cannot be read is refused,
+    naming it."""
+    import shutil
+
+    from identification import io
+    from identification import tune as T
+
+    ck, at2 = tmp_path / "t.json.ckpt.npz", tmp_path / "at2.ckpt.npz"
+    real_bar = T.progress_bar
+
+    def bar_keeping_the_second_checkpoint(*a, **k):
+        bar, done = real_bar(*a, **k), []
+
+        def update(n=1):
+            done.append(n)
+            if sum(done) == 2:          # where Ctrl-C would raise KeyboardInterrupt
+                shutil.copy(ck, at2)
+        bar.update = update
+        return bar
+
+    monkeypatch.setattr(T, "SAVE_EVERY_S", 0.0)         # a checkpoint after every iteration
+    monkeypatch.setattr(T, "progress_bar", bar_keeping_the_second_checkpoint)
+    whole, hist = T.tune("pid", short_problem, steps=4, lr=0.05, progress=False, checkpoint=ck)
+    monkeypatch.setattr(T, "progress_bar", real_bar)
+    assert int(np.load(at2)["iteration"]) == 2
+    again, hist2 = T.tune("pid", short_problem, steps=4, lr=0.05, progress=False, checkpoint=at2,
+                          resume=True)
+    assert hist2 == hist and len(hist) == 4
+    for k in whole:
+        np.testing.assert_array_equal(np.asarray(again[k]), np.asarray(whole[k]))
+
+    with pytest.raises(ValueError, match="at2.ckpt.npz: checkpoint belongs to a different tuning"):
+        T.tune("pid", short_problem, steps=4, lr=0.1, progress=False, checkpoint=at2, resume=True)
+    at2.write_bytes(b"not a checkpoint")
+    with pytest.raises(io.DataError, match="at2.ckpt.npz: the checkpoint is unreadable"):
+        T.tune("pid", short_problem, steps=4, lr=0.05, progress=False, checkpoint=at2, resume=True)
+
+
 # --- full-state feedback (θ1, θ2, link and rates per drive), LQI-initialised -----------------
 def test_full_state_lqi_stable_and_tracks_step(short_problem):
     from identification import evaluation as E

@@ -42,7 +42,11 @@ def register(subparsers, parent) -> None:
     st.add_argument("--step", type=O.finite, nargs=3, default=None, metavar=("DTHETA", "DR", "DZ"),
                     help="step sizes [rad, m, m] (default 0.02 rad, 1 mm, 1 mm)")
     st.add_argument("--seed", type=O.integer, default=0)
-    st.add_argument("--out", default=None, help="write the result JSON (gains included) here")
+    st.add_argument("--out", default=None,
+                    help="write the result JSON (gains included) here; the tuning's state is saved "
+                         "to OUT.ckpt.npz after every iteration while it runs")
+    st.add_argument("--resume", action="store_true",
+                    help="continue an interrupted tuning from OUT.ckpt.npz (needs --out)")
     st.set_defaults(func=cmd_tune)
 
     tr = subparsers.add_parser(
@@ -91,17 +95,28 @@ def cmd_tune(args):
 
     from identification import tune as T
     from identification.cli import emit, CLIError
-    from identification.io import atomic_write_text
+    from identification.io import atomic_write_text, check_outputs
+    from robotau_jax.params import preset
 
     if args.robust < 0:
         raise CLIError("--robust N must be >= 0")
     if not 0 <= args.spread < 1:
         raise CLIError("--spread must be in [0, 1)")
+    if args.resume and not args.out:
+        raise CLIError("--resume continues from OUT.ckpt.npz: give the --out of the interrupted run")
+    ck = Path(str(args.out) + ".ckpt.npz") if args.out else None
+    check_outputs([args.out, ck])
+    options = dict(steps=args.steps, lr=args.lr, loss=args.loss, robust=args.robust,
+                   spread=args.spread, seed=args.seed, clip=args.clip)
+    if args.resume:                 # a checkpoint it cannot use is refused before any work
+        _, q0, q1 = T.step_targets(args.joint, args.step)
+        T.read_checkpoint(ck, T.fingerprint(args.controller, args.model, preset(args.preset), q0, q1,
+                                            T.T_END, T.N_SAMPLES, **options, init=None))
     prob = T.make_problem(args.model, args.joint, args.preset, args.step)
-    result = compare(args.controller, prob, steps=args.steps, lr=args.lr, loss=args.loss,
-                     robust=args.robust, spread=args.spread, seed=args.seed, clip=args.clip)
+    result = compare(args.controller, prob, **options, checkpoint=ck, resume=args.resume)
     if args.out:
         atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+        ck.unlink(missing_ok=True)          # the result on disk is the finished tuning
     lines = [f"{args.controller} on {args.model}, joint {args.joint}: {result['baseline_design']}"]
     for jn in result["tuned"]:
         b, t = result["baseline"].get(jn, {}), result["tuned"][jn]
@@ -112,16 +127,18 @@ def cmd_tune(args):
     return 0
 
 
-def compare(kind, prob, *, steps=40, lr=0.05, loss="ise", robust=0, spread=0.3, seed=0, clip=None):
+def compare(kind, prob, *, steps=40, lr=0.05, loss="ise", robust=0, spread=0.3, seed=0, clip=None,
+            checkpoint=None, resume=False):
     """Baseline (thesis design, or classical PID where the thesis design fails or does not
-    exist) and the tuned controller on the same plant and step."""
+    exist) and the tuned controller on the same plant and step (``checkpoint``, ``resume``:
+    :func:`identification.tune.tune`'s)."""
     from identification import evaluation as E
     from identification import tune as T
 
+    gains, hist = T.tune(kind, prob, steps=steps, lr=lr, loss=loss, robust=robust, spread=spread,
+                         seed=seed, clip=clip, checkpoint=checkpoint, resume=resume)
     baseline_kind, baseline_gains, note = baseline_for(prob)
     base = E.evaluate(baseline_kind, baseline_gains, prob)
-    gains, hist = T.tune(kind, prob, steps=steps, lr=lr, loss=loss, robust=robust, spread=spread,
-                         seed=seed, clip=clip)
     tuned = E.evaluate(kind, gains, prob)
     out = {"baseline": base, "tuned": tuned, "gains": E.gains_json(gains),
            "baseline_design": note, "controller": kind, "model": prob.model_name,
