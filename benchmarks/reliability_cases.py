@@ -362,6 +362,18 @@ def _design_resumed(d: Path) -> str | None:
     return None if isinstance(it, int) and it > 0 else f"E.json says resumed_from_iteration = {it!r}"
 
 
+def _damaged_checkpoints(add, k: str, cmd: str, name: str, run: str, *setup, state: bool = True) -> None:
+    """The cases every checkpointing command shares: ``cmd --resume`` with ``run``'s genuine
+    checkpoint at ``name`` empty, truncated, without its fingerprint and (``state``) without the
+    first array of its optimiser's state."""
+    kinds = [("empty", "checkpoint empty"), ("truncated", "checkpoint truncated"),
+             ("missing-key", "checkpoint without 'fingerprint'")]
+    kinds += [("missing-state", "checkpoint without state s0")] if state else []
+    for kind, what in kinds:
+        add(C(k, f"{run} --resume, {what}", cmd + " --resume --json", *setup,
+              CKPT_FILE(kind, name, run), culprit=(name,), max_wall=FAST_S))
+
+
 def _tune_resumed(d: Path) -> str | None:
     try:
         gains = json.loads((d / "T.json").read_text()).get("gains")
@@ -653,14 +665,7 @@ def cases() -> list[Case]:
     add(C(k, "design --resume from the genuine checkpoint of that run", DRUN + " --resume --json", P,
           CKPT_FILE("real", DES_CKPT, "design"), expect="ok", may_delete=(DES_CKPT,),
           modes={"E.csv": None, "E.json": None}, verify=_design_resumed, note="continues the interrupted run"))
-    add(C(k, "design --resume, checkpoint empty", DRUN + " --resume --json", P,
-          CKPT_FILE("empty", DES_CKPT, "design"), culprit=(DES_CKPT,), max_wall=FAST_S))
-    add(C(k, "design --resume, checkpoint truncated", DRUN + " --resume --json", P,
-          CKPT_FILE("truncated", DES_CKPT, "design"), culprit=(DES_CKPT,), max_wall=FAST_S))
-    add(C(k, "design --resume, checkpoint without 'fingerprint'", DRUN + " --resume --json", P,
-          CKPT_FILE("missing-key", DES_CKPT, "design"), culprit=(DES_CKPT,), max_wall=FAST_S))
-    add(C(k, "design --resume, checkpoint without state s0", DRUN + " --resume --json", P,
-          CKPT_FILE("missing-state", DES_CKPT, "design"), culprit=(DES_CKPT,), max_wall=FAST_S))
+    _damaged_checkpoints(add, k, DRUN, DES_CKPT, "design", P, state=True)
     add(C(k, "design --resume, checkpoint of a different design (--seed 1)",
           DRUN + " --seed 1 --resume --json", P, CKPT_FILE("real", DES_CKPT, "design"),
           culprit=(DES_CKPT, "different design"), max_wall=FAST_S))
@@ -678,12 +683,7 @@ def cases() -> list[Case]:
     add(C(k, "sweep --resume from the genuine checkpoint of that run", WRUN + " --resume --json",
           CKPT_FILE("real", SW_CKPT, "sweep"), expect="ok", may_delete=(SW_CKPT,),
           modes={"W.csv": None}, verify=_sweep_resumed, note="continues the interrupted run"))
-    add(C(k, "sweep --resume, checkpoint empty", WRUN + " --resume --json",
-          CKPT_FILE("empty", SW_CKPT, "sweep"), culprit=(SW_CKPT,), max_wall=FAST_S))
-    add(C(k, "sweep --resume, checkpoint truncated", WRUN + " --resume --json",
-          CKPT_FILE("truncated", SW_CKPT, "sweep"), culprit=(SW_CKPT,), max_wall=FAST_S))
-    add(C(k, "sweep --resume, checkpoint without 'fingerprint'", WRUN + " --resume --json",
-          CKPT_FILE("missing-key", SW_CKPT, "sweep"), culprit=(SW_CKPT,), max_wall=FAST_S))
+    _damaged_checkpoints(add, k, WRUN, SW_CKPT, "sweep", state=False)
     add(C(k, "sweep --resume, checkpoint of a different sweep (--t-final 0.4)",
           WRUN.replace("--t-final 0.5", "--t-final 0.4") + " --resume --json",
           CKPT_FILE("real", SW_CKPT, "sweep"), culprit=(SW_CKPT, "different sweep"), max_wall=FAST_S))
@@ -701,14 +701,7 @@ def cases() -> list[Case]:
           CKPT_FILE("real", TU_CKPT, "tune"), expect="ok", may_delete=(TU_CKPT,),
           modes={"T.json": None}, stderr_has="resuming from", verify=_tune_resumed,
           note="continues the interrupted run"))
-    add(C(k, "tune --resume, checkpoint empty", TRUN + " --resume --json",
-          CKPT_FILE("empty", TU_CKPT, "tune"), culprit=(TU_CKPT,), max_wall=FAST_S))
-    add(C(k, "tune --resume, checkpoint truncated", TRUN + " --resume --json",
-          CKPT_FILE("truncated", TU_CKPT, "tune"), culprit=(TU_CKPT,), max_wall=FAST_S))
-    add(C(k, "tune --resume, checkpoint without 'fingerprint'", TRUN + " --resume --json",
-          CKPT_FILE("missing-key", TU_CKPT, "tune"), culprit=(TU_CKPT,), max_wall=FAST_S))
-    add(C(k, "tune --resume, checkpoint without state s0", TRUN + " --resume --json",
-          CKPT_FILE("missing-state", TU_CKPT, "tune"), culprit=(TU_CKPT,), max_wall=FAST_S))
+    _damaged_checkpoints(add, k, TRUN, TU_CKPT, "tune", state=True)
     add(C(k, "tune --resume, checkpoint of a different tuning (--lr 0.1)",
           TRUN + " --lr 0.1 --resume --json", CKPT_FILE("real", TU_CKPT, "tune"),
           culprit=(TU_CKPT, "different tuning"), max_wall=FAST_S))

@@ -45,3 +45,27 @@ def run_cli(capsys):
         return rc, json.loads(lines[0])
 
     return run
+
+
+@pytest.fixture
+def copy_checkpoint_at(monkeypatch):
+    """``copy_checkpoint_at(module, ck, at, n)``: every ``module.progress_bar`` copies the
+    checkpoint ``ck`` to ``at`` when its bar reaches ``n``, where Ctrl-C would stop the loop
+    (each bar's ``update`` is the loop's interruption point); the returned function puts the
+    real bar back."""
+    def install(module, ck: Path, at: Path, n: int):
+        real_bar = module.progress_bar
+
+        def bar_copying_the_checkpoint(*a, **k):
+            bar, done = real_bar(*a, **k), []
+
+            def update(m=1):
+                done.append(m)
+                if sum(done) == n:
+                    shutil.copy(ck, at)
+            bar.update = update
+            return bar
+
+        monkeypatch.setattr(module, "progress_bar", bar_copying_the_checkpoint)
+        return lambda: monkeypatch.setattr(module, "progress_bar", real_bar)
+    return install

@@ -144,33 +144,20 @@ def test_few_adam_steps_reduce_loss(short_problem):
     assert min(hist[1:]) < hist[0]
 
 
-def test_an_interrupted_tuning_resumes_to_the_same_gains(short_problem, tmp_path, monkeypatch):
+def test_an_interrupted_tuning_resumes_to_the_same_gains(short_problem, tmp_path, monkeypatch,
+                                                        copy_checkpoint_at):
     """The checkpoint a tuning leaves when Ctrl-C stops it at the progress bar after 2 of 4
     iterations (it is saved before the bar moves), resumed: the same gains and losses as the
     tuning run through; a checkpoint of another tuning or one that cannot be read is refused,
     naming it."""
-    import shutil
-
     from identification import io
     from identification import tune as T
 
     ck, at2 = tmp_path / "t.json.ckpt.npz", tmp_path / "at2.ckpt.npz"
-    real_bar = T.progress_bar
-
-    def bar_keeping_the_second_checkpoint(*a, **k):
-        bar, done = real_bar(*a, **k), []
-
-        def update(n=1):
-            done.append(n)
-            if sum(done) == 2:          # where Ctrl-C would raise KeyboardInterrupt
-                shutil.copy(ck, at2)
-        bar.update = update
-        return bar
-
     monkeypatch.setattr(T, "SAVE_EVERY_S", 0.0)         # a checkpoint after every iteration
-    monkeypatch.setattr(T, "progress_bar", bar_keeping_the_second_checkpoint)
+    restore_bar = copy_checkpoint_at(T, ck, at2, 2)
     whole, hist = T.tune("pid", short_problem, steps=4, lr=0.05, progress=False, checkpoint=ck)
-    monkeypatch.setattr(T, "progress_bar", real_bar)
+    restore_bar()
     assert int(np.load(at2)["iteration"]) == 2
     again, hist2 = T.tune("pid", short_problem, steps=4, lr=0.05, progress=False, checkpoint=at2,
                           resume=True)

@@ -562,13 +562,11 @@ def test_the_bound_is_computed_with_integration_steps_it_does_not_depend_on():
     np.testing.assert_allclose(accepted[near], finer[near], rtol=2 * STEP_CHECK_RTOL)
 
 
-def test_an_interrupted_design_resumes_to_the_same_experiment(tmp_path, monkeypatch):
+def test_an_interrupted_design_resumes_to_the_same_experiment(tmp_path, copy_checkpoint_at):
     """The checkpoint a design leaves when Ctrl-C stops it at the progress bar after 2 of 4
     iterations (it is saved before the bar moves), resumed: the same experiment, bound and
     history as the design run through; a checkpoint of another design or one that cannot be
     read is refused, naming it."""
-    import shutil
-
     from identification import io, optimal_design
     from identification.optimal_design import DesignOptions, design
     from robotau_jax.params import load_params
@@ -576,21 +574,9 @@ def test_an_interrupted_design_resumes_to_the_same_experiment(tmp_path, monkeypa
     p = load_params(TRUTH)
     opts = DesignOptions(duration=0.5, periods=1, n_harmonics=2, iterations=4, repeats=0)
     ck, at2 = tmp_path / "exc.csv.ckpt.npz", tmp_path / "at2.ckpt.npz"
-    real_bar = optimal_design.progress_bar
-
-    def bar_keeping_the_second_checkpoint(*a, **k):
-        bar, done = real_bar(*a, **k), []
-
-        def update(n=1):
-            done.append(n)
-            if sum(done) == 2:          # where Ctrl-C would raise KeyboardInterrupt
-                shutil.copy(ck, at2)
-        bar.update = update
-        return bar
-
-    monkeypatch.setattr(optimal_design, "progress_bar", bar_keeping_the_second_checkpoint)
+    restore_bar = copy_checkpoint_at(optimal_design, ck, at2, 2)
     whole = design(p, opts, progress=False, checkpoint=ck)
-    monkeypatch.setattr(optimal_design, "progress_bar", real_bar)
+    restore_bar()
     assert int(np.load(at2)["iteration"]) == 2
     again = design(p, opts, progress=False, checkpoint=at2, resume=True)
     np.testing.assert_array_equal(again["after"], whole["after"])
