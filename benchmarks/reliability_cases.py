@@ -60,11 +60,12 @@ CKPT = "R.json.ckpt.npz"            # identify --out R.json checkpoints here
 DES_CKPT = "E.csv.ckpt.npz"         # design --out E.csv checkpoints here
 SW_CKPT = "W.csv.ckpt.npz"          # sweep --out W.csv checkpoints here
 TU_CKPT = "T.json.ckpt.npz"         # tune --out T.json checkpoints here
+WIN_CKPT = "R.json.ckpt.window.npz"  # identify --out R.json --window S keeps its window's start here
 
 CLASSES = {
     "1": "an output equal to another output or to an input (also through a symlink)",
     "2": "file-system faults",
-    "3": "checkpoints of identify, design, sweep and tune --resume",
+    "3": "checkpoints of identify (its window start too), design, sweep and tune --resume",
     "4": "valid JSON of the wrong shape",
     "5": "non-finite or out-of-range numbers",
     "6": "options that can be checked up front (timed)",
@@ -198,6 +199,12 @@ def _sweep_run_args(out: str = "W.csv") -> list[str]:
             "--t-final", "0.5", "--chunk", "4", "--no-progress", "--out", out]
 
 
+def _window_run_args(out: str = "R.json") -> list[str]:
+    # the window's fits (some 30 s), then the whole recording's, long enough to stop in
+    return ["identify", "rec.csv", "--out", out, "--starts", "2", "--window", "0.3", "--max-iter", "20",
+            "--no-progress"]
+
+
 def _tune_run_args(out: str = "T.json") -> list[str]:
     # its first checkpoint comes after the first iteration, the rest some 10 s later
     return ["tune", "--steps", "200", "--out", out]
@@ -207,7 +214,8 @@ def _tune_run_args(out: str = "T.json") -> list[str]:
 _CKPT_RUNS = {"identify": (lambda d: REC()(d), _interrupt_run_args, CKPT),
               "design": (lambda d: PARAMS()(d), _design_run_args, DES_CKPT),
               "sweep": (lambda d: None, _sweep_run_args, SW_CKPT),
-              "tune": (lambda d: None, _tune_run_args, TU_CKPT)}
+              "tune": (lambda d: None, _tune_run_args, TU_CKPT),
+              "identify --window": (lambda d: REC()(d), _window_run_args, WIN_CKPT)}
 
 
 def real_checkpoint(run: str = "identify") -> bytes | None:
@@ -372,6 +380,17 @@ def _damaged_checkpoints(add, k: str, cmd: str, name: str, run: str, *setup, sta
     for kind, what in kinds:
         add(C(k, f"{run} --resume, {what}", cmd + " --resume --json", *setup,
               CKPT_FILE(kind, name, run), culprit=(name,), max_wall=FAST_S))
+
+
+def _window_resumed(d: Path) -> str | None:
+    try:
+        res = json.loads((d / "R.json").read_text())
+    except (OSError, ValueError):
+        return "no readable R.json"
+    left = [c for c in (CKPT, WIN_CKPT) if (d / c).exists()]
+    if left:
+        return f"{', '.join(left)} left after the result was written"
+    return None if isinstance(res.get("window_start"), dict) else "R.json has no window_start"
 
 
 def _tune_resumed(d: Path) -> str | None:
@@ -657,6 +676,20 @@ def cases() -> list[Case]:
           DIR(CKPT), culprit=(CKPT,)))
     add(C(k, "--resume with no checkpoint (must say so and run)", _identify("--resume --json"), R,
           expect="ok", stderr_has="no checkpoint", modes={"R.json": None}))
+    # identify with a window start: the window's start, kept beside the fit's checkpoint
+    WIN = shlex.join(_window_run_args())
+    add(C(k, "identify --window: Ctrl-C after the window's checkpoint (a previous R.json exists)",
+          WIN + " --json", R, PRIOR("R.json"), interrupt=WIN_CKPT, expect="any",
+          after=_stash_checkpoint("identify --window"),
+          note="SIGINT once R.json.ckpt.window.npz appears; exit 130 expected, R.json kept"))
+    add(C(k, "identify --window --resume from the genuine window checkpoint of that run",
+          WIN + " --resume --json", R, CKPT_FILE("real", WIN_CKPT, "identify --window"), expect="ok",
+          may_delete=(WIN_CKPT,), modes={"R.json": None}, stderr_has="resuming from R.json.ckpt.window.npz",
+          verify=_window_resumed, note="the whole recording's fit, without the window's fits"))
+    _damaged_checkpoints(add, k, WIN, WIN_CKPT, "identify --window", R, state=False)
+    add(C(k, "identify --window --resume, window checkpoint of a different run (--seed 1)",
+          WIN + " --seed 1 --resume --json", R, CKPT_FILE("real", WIN_CKPT, "identify --window"),
+          culprit=(WIN_CKPT, "different run"), max_wall=FAST_S))
     # design: the same, for its optimisation's checkpoint
     DRUN = shlex.join(_design_run_args())
     add(C(k, "design: Ctrl-C after the first checkpoint (a previous E.csv exists)", DRUN + " --json", P,

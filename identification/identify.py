@@ -44,7 +44,7 @@ from robotau_jax.models import get_model
 from robotau_jax.params import PARAM_NAMES, Params, load_params, preset
 
 from . import solve
-from .io import DataError, check_outputs, write_json
+from .io import DataError, check_outputs, json_text, resume_checkpoint, save_checkpoint, write_json
 from .parametrization import (group_initial_values, group_name, parse_estimate, scale_groups,
                               start_points)
 from .plots import plot_identification, plot_signals
@@ -208,8 +208,9 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
     prob = Problem(rec, p0, groups, model=model, rtol=sim_rtol, atol=sim_atol, highpass_hz=highpass_hz)
     ck = Path(checkpoint) if checkpoint is not None else (
         Path(str(out) + ".ckpt.npz") if out is not None else None)
+    wck = window_checkpoint(ck)
     inputs = (rec.path, rec.sidecar) + ((init,) if isinstance(init, (str, os.PathLike)) else ())
-    check_outputs([out, plot, ck], inputs)
+    check_outputs([out, plot, ck, wck], inputs)
     window_s, n_starts, spread = _start_defaults(rec, prob, preset(preset_name), window_s, n_starts,
                                                  spread, optimizer)
     Z0 = start_points(prob.P, n_starts, spread, seed)
@@ -230,11 +231,26 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         fine["n"] = steps.fine(z, "window's combination")
         return Problem(r, p0, groups, model=model, highpass_hz=highpass_hz, n_sub=fine["n"])
 
-    window = None
+    window = saved = None
     if window_s is not None:
         if n_starts < 2 or optimizer != "lm":
             raise ValueError("identify: a window start needs at least two starts (--starts) and "
                              "the lm optimizer")
+        wfp = prob.fingerprint(extra=("window", optimizer, n_starts, spread, seed, lr, Z0.tolist(),
+                                      window_s, max_iter))
+        if resume and wck is not None and wck.is_file():
+            saved = _read_window_checkpoint(wck, wfp, Z0.shape[1])
+    if saved is not None:
+        z, window = saved["z"], saved["window"]
+        checks[:] = saved["checks"]
+        log(f"resuming from {wck}: the window's start, without its fits")
+        log(_window_summary(window))
+        if window["above_noise"]:
+            log(f"warning: {window_warning(window['above_noise'])}")
+        Z0 = z[None]
+        if saved["n_sub"] is not None:
+            prob = steps(saved["n_sub"])
+    elif window_s is not None:
         # the window's fits choose the basins, with the closed loop's (coarser) steps
         z, window = window_start(
             lambda r: Problem(r, p0, groups, model=model, rtol=sim_rtol, atol=sim_atol,
@@ -253,6 +269,12 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
             # mode up to 3× off too)
             p_w = prob.params(z)
             prob = steps(substeps(prob.model, p_w, loop_setup(rec, p_w, measured_feedback=prob.measured_feedback)))
+        if wck is not None:
+            # the window's fits take a third of a long run: a Ctrl-C in the whole recording's
+            # fit resumes after them
+            save_checkpoint(wck, fingerprint=wfp, z=np.asarray(z, dtype=np.float64),
+                            window=json_text(window, indent=None), checks=json_text(checks, indent=None),
+                            n_sub=-1 if not (stepped or coarse is not None) else int(prob.n_sub))
     elif stepped:
         prob = steps(steps.fine(Z0[0], "start"))
     fp = prob.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist(), window_s))
@@ -287,9 +309,38 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
                             run, result, prob.g0, title=f"identify {Path(prob.rec.path).name}")
     if out is not None:                   # last: a result on disk means the whole run succeeded
         write_json(out, result)
-        if ck is not None and ck.exists():
-            ck.unlink()
+        for c in (ck, wck):
+            if c is not None and c.exists():
+                c.unlink()
     return result
+
+
+WINDOW_CHECKPOINT_KEYS = ("fingerprint", "z", "window", "checks", "n_sub")
+
+
+def window_checkpoint(ck: Path | None) -> Path | None:
+    """Where a run with checkpoint ``ck`` (``R.json.ckpt.npz``) keeps its window's start
+    (``R.json.ckpt.window.npz``): the start the whole recording's fit begins from, its report,
+    and the integration steps chosen for it."""
+    return None if ck is None else ck.with_name(ck.stem + ".window.npz")
+
+
+def _read_window_checkpoint(path: Path, fp: str, n_groups: int) -> dict:
+    """The window's start a ``--resume`` continues from (:func:`window_checkpoint`); one that
+    cannot be read, is incomplete or belongs to another run is refused, naming it."""
+    ck = resume_checkpoint(path, fp, WINDOW_CHECKPOINT_KEYS,
+                           "run (recording, parameters, options or starts differ)")
+    try:
+        out = {"z": np.asarray(ck["z"], dtype=np.float64), "window": json.loads(str(ck["window"])),
+               "checks": json.loads(str(ck["checks"])), "n_sub": int(ck["n_sub"])}
+        ok = out["z"].shape == (n_groups,) and isinstance(out["window"], dict) and isinstance(out["checks"], list)
+    except (ValueError, TypeError):
+        ok = False
+    if not ok:
+        raise DataError(f"{path}: the checkpoint is incomplete (the window's start); delete it to "
+                        "start over, or run without --resume")
+    out["n_sub"] = None if out["n_sub"] < 0 else out["n_sub"]
+    return out
 
 
 def _start_defaults(rec, prob: Problem, nominal: Params, window_s, n_starts, spread, optimizer):

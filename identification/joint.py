@@ -40,7 +40,8 @@ from robotau_jax.params import Params, load_params, preset
 
 from . import solve
 from .identify import (AT_ESTIMATE, STEP_CHECK_COST, Problem, _estimated, _f, _Steps, drive_levels,
-                       final_residuals, fit_warnings, identify, refine_at_estimate, steps_warning)
+                       final_residuals, fit_warnings, identify, refine_at_estimate, steps_warning,
+                       window_checkpoint)
 from .io import DataError, check_outputs, read_json, write_json
 from .parametrization import group_initial_values, group_name, parse_estimate, scale_groups
 from .plots import plot_identification, plot_joint_std
@@ -182,7 +183,8 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
     ck_first = Path(str(out) + ".first.ckpt.npz") if out is not None else None
     inputs = [x for r in recs for x in (r.path, r.sidecar)] + [
         x for x in (init, first) if isinstance(x, (str, os.PathLike))]
-    check_outputs([out, ck, ck_first], inputs, figures=figures + ([] if plot is None else [plot]))
+    check_outputs([out, ck, ck_first, window_checkpoint(ck_first)], inputs,
+                  figures=figures + ([] if plot is None else [plot]))
     p0 = init if isinstance(init, Params) else (
         load_params(init, base=preset_name) if init is not None else preset(preset_name))
     groups = parse_estimate(estimate)
@@ -240,7 +242,7 @@ def identify_joint(rec_paths: Sequence[str | os.PathLike], *, estimate=None,
                        [_inf(g[n]["rel_std_pct"]) for n in result["estimated"]] if gn != "rel_std_pct" else None)
     if out is not None:
         write_json(out, result)
-        for c in (ck, ck_first):
+        for c in (ck, ck_first, window_checkpoint(ck_first)):
             if c.exists():
                 c.unlink()
     return result

@@ -4,6 +4,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from identification.parametrization import BASE_GROUPS_UNKNOWN
 from identification.recording import OUTPUTS, load_recording
@@ -183,8 +184,6 @@ def test_redistributed_starts_keep_each_chains_inertia_and_move_its_split():
 
 def test_window_start_is_the_default_where_the_recording_resolves_the_belt_modes():
     from types import SimpleNamespace
-
-    import pytest
 
     from identification.identify import _start_defaults
     from identification.replay import loop_setup, oscillatory_modes_hz
@@ -414,3 +413,48 @@ def test_identify_warns_at_once_when_the_window_leaves_a_drive_above_its_noise(m
     out = I.identify(REC, estimate="KT2h", window_s=0.5, n_starts=2, max_iter=2, progress=False, repeats=0)
     assert "drive h's signals 37 standard deviations above their noise" in out["warnings"][0]
     assert out["window_start"]["above_noise"] == {"h": 37.4}
+
+
+def test_an_identification_interrupted_after_its_window_resumes_without_its_fits(tmp_path, monkeypatch):
+    """Ctrl-C in the whole recording's fit, after the window's fits: ``--resume`` starts that
+    fit from the window's start kept in R.json.ckpt.window.npz, without fitting the window
+    again, to the result of the run not interrupted (which leaves no checkpoint behind); a
+    window checkpoint of another run, or one that cannot be read, is refused, naming it."""
+    from identification import io
+    from identification import identify as I
+
+    calls = []
+
+    def window_start(problem_at, rec, Z0, window_s, **kw):
+        calls.append(window_s)
+        return Z0[0] + 0.01, {"samples": 101, "chosen": {"other": 0}, "redrawn": [], "refined_s": None,
+                              "above_noise": {}, "damping": 1e-3}
+    monkeypatch.setattr(I, "window_start", window_start)
+    kw = dict(estimate="KT2h", window_s=0.5, n_starts=2, max_iter=2, progress=False, repeats=0)
+    whole = I.identify(REC, out=tmp_path / "W.json", **kw)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["W.json"]
+
+    real_run = I.solve.run
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(I.solve, "run", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        I.identify(REC, out=tmp_path / "R.json", **kw)
+    wck = tmp_path / "R.json.ckpt.window.npz"
+    assert wck.is_file() and not (tmp_path / "R.json").exists()
+    monkeypatch.setattr(I.solve, "run", real_run)
+    kept = wck.read_bytes()
+
+    with pytest.raises(ValueError, match="R.json.ckpt.window.npz: checkpoint belongs to a different run"):
+        I.identify(REC, out=tmp_path / "R.json", resume=True, **{**kw, "max_iter": 3})
+    wck.write_bytes(b"not a checkpoint")
+    with pytest.raises(io.DataError, match="R.json.ckpt.window.npz: the checkpoint is unreadable"):
+        I.identify(REC, out=tmp_path / "R.json", resume=True, **kw)
+
+    wck.write_bytes(kept)
+    calls.clear()
+    again = I.identify(REC, out=tmp_path / "R.json", resume=True, **kw)
+    assert calls == [] and not wck.exists()
+    assert again["groups"] == whole["groups"] and again["window_start"] == whole["window_start"]
+    assert again["integration"] == whole["integration"]

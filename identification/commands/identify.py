@@ -62,7 +62,9 @@ def register(subparsers, parent):
                    help="FIG.png: measured vs simulated, residuals, convergence, correlation; with several "
                         "recordings FIG.png compares every group's std from each recording alone and from "
                         "all together, and FIG-1.png, FIG-2.png, ... are each recording's fit")
-    p.add_argument("--resume", action="store_true", help="continue from RESULT.json.ckpt.npz")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from RESULT.json.ckpt.npz (the whole recording's fit) and, with a "
+                        "window start, RESULT.json.ckpt.window.npz (the window's start, without its fits)")
     p.add_argument("--starts", type=O.count, default=None,
                    help="multi-start: starts perturbed from the guess (default 4; 8 with a window start)")
     p.add_argument("--spread", type=O.factor, default=None,
