@@ -244,12 +244,6 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
         z, window = saved["z"], saved["window"]
         checks[:] = saved["checks"]
         log(f"resuming from {wck}: the window's start, without its fits")
-        log(_window_summary(window))
-        if window["above_noise"]:
-            log(f"warning: {window_warning(window['above_noise'])}")
-        Z0 = z[None]
-        if saved["n_sub"] is not None:
-            prob = steps(saved["n_sub"])
     elif window_s is not None:
         # the window's fits choose the basins, with the closed loop's (coarser) steps
         z, window = window_start(
@@ -257,11 +251,16 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
                               highpass_hz=highpass_hz, n_sub=coarse),
             rec, Z0, window_s, max_iter=max_iter, progress=progress, spread=spread, seed=seed,
             refine_at=refine_at if stepped else None)
+    if window is not None:
         log(_window_summary(window))
         if window["above_noise"]:
             # said now: the whole recording's fit from here can take many slow iterations
             log(f"warning: {window_warning(window['above_noise'])}")
         Z0 = z[None]
+    if saved is not None:
+        if saved["n_sub"] is not None:
+            prob = steps(saved["n_sub"])
+    elif window is not None:
         if stepped:
             prob = steps(fine["n"] if "n" in fine else steps.fine(z, "window's estimate"))
         elif coarse is not None:
@@ -274,7 +273,7 @@ def identify(rec_path: str | os.PathLike, *, estimate=None, init: str | os.PathL
             # fit resumes after them
             save_checkpoint(wck, fingerprint=wfp, z=np.asarray(z, dtype=np.float64),
                             window=json_text(window, indent=None), checks=json_text(checks, indent=None),
-                            n_sub=-1 if not (stepped or coarse is not None) else int(prob.n_sub))
+                            n_sub=-1 if prob.n_sub is None else int(prob.n_sub))
     elif stepped:
         prob = steps(steps.fine(Z0[0], "start"))
     fp = prob.fingerprint(extra=(optimizer, n_starts, spread, seed, lr, Z0.tolist(), window_s))
