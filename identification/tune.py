@@ -427,6 +427,6 @@ def tune(kind: str, prob: StepProblem, *, steps: int = 60, lr: float = 0.1, loss
                                 **{f"x{k}": a for k, a in enumerate(xs)},
                                 **{f"s{k}": a for k, a in enumerate(ss)},
                                 **{f"b{k}": a for k, a in enumerate(bs)})
-            bar.update(1)               # where Ctrl-C stops the loop: after the checkpoint
+            bar.update(1)               # where Ctrl-C stops the loop: at most SAVE_EVERY_S after a checkpoint
             bar.set_postfix_str(f"loss {val:.5g} (best {best[0]:.5g})")
     return from_signed_log(best[1], signs, g0, free), history
