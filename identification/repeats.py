@@ -43,8 +43,12 @@ N_REPEATS = 64
 BATCH = 8            # repeats vmapped together (small loops run faster batched than one by one);
                      # the batches run side by side (identification.parallel)
 # the bias is removed along the directions the data determine to this relative σ (log units)
-# or better: there the linearised δ_s describe the estimator; beyond it they are noise
-BIAS_DIRECTIONS_STD = 0.1
+# or better: up to there a Gauss–Newton step from the truth lands where the nonlinear fit does,
+# so the linearised δ_s describe the estimator. The directions just short of 2 % on a group
+# (a shaft's damping c2 against its motor's cm + c1) lie at 0.05–0.2 and carry the largest
+# bias; cutting at 0.1 left it in where such a direction fell above, moving the motor's damping
+# by 2σ between one recording and the next (benchmarks/bias_directions.py)
+BIAS_DIRECTIONS_STD = 0.3
 
 
 def simulated_repeats(prob, z: np.ndarray, J: np.ndarray, *, n: int = N_REPEATS,
@@ -140,18 +144,19 @@ def batched_repeats(residual: Callable, p, *, n: int, seed: int) -> np.ndarray:
     return np.concatenate([np.asarray(r) for r, _ in out])[:n]
 
 
-def corrected(z: np.ndarray, stats: dict, rep: dict) -> tuple[np.ndarray, np.ndarray]:
+def corrected(z: np.ndarray, stats: dict, rep: dict, *,
+              directions_std: float = BIAS_DIRECTIONS_STD) -> tuple[np.ndarray, np.ndarray]:
     """The estimate less the repeats' bias, and its relative σ.
 
     The bias is removed only along the directions the data determine (right singular vectors
-    of J whose σ is at most :data:`BIAS_DIRECTIONS_STD`): in the others the linearisation
+    of J whose σ is at most ``directions_std``, :data:`BIAS_DIRECTIONS_STD`): in the others the linearisation
     means little and the bias estimate is mostly the repeats' own scatter. σ: the repeats'
     spread, scaled by σ̂ like the Gauss–Newton covariance and widened by the bias estimate's
     own uncertainty (cov/n); infinite where the Gauss–Newton σ is (a direction the data do
     not see)."""
     s, Vt, s2 = stats["s"], stats["Vt"], stats["sigma2"]
     with np.errstate(divide="ignore"):
-        det = math.sqrt(s2) / np.where(s > 0, s, np.nan) <= BIAS_DIRECTIONS_STD
+        det = math.sqrt(s2) / np.where(s > 0, s, np.nan) <= directions_std
     V = Vt[det].T
     b = V @ (V.T @ rep["bias"])
     std = np.sqrt(np.maximum(np.diag(rep["cov"]), 0.0) * s2 * (1.0 + 1.0 / rep["n"]))
