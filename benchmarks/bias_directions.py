@@ -83,13 +83,44 @@ def summary(runs: list[dict], caps) -> dict:
     return out
 
 
+def report(res: dict) -> str:
+    """A result's summary as a markdown table: per truth and group (relative σ within 30 %, above
+    0.5 %), the mean and RMS error in σ over the seeds at the fit's minimum and for every cap."""
+    out = []
+    for t, e in res["truths"].items():
+        sm = e["summary"]
+        keys = list(sm)
+        out.append(f"truth seed {t}, {len(e['runs'])} noise seeds: mean / RMS error over the seeds, in σ")
+        out.append("")
+        out.append("| group | σ [%] | " + " | ".join("minimum" if k == "fitted" else f"removed to {float(k):.0%}"
+                                                       for k in keys) + " |")
+        out.append("|---|---:|" + "---:|" * len(keys))
+        for n, v in sm["fitted"].items():
+            if v["std_pct"] > 0.5:
+                out.append(f"| {n} | {v['std_pct']:.3g} | " + " | ".join(
+                    f"{sm[k][n]['mean_error_sigma']:+.2f} / {sm[k][n]['rms_error_sigma']:.2f}" for k in keys) + " |")
+        out.append("")
+    rows = [(e["summary"], n) for e in res["truths"].values() for n, v in e["summary"]["fitted"].items()
+            if v["std_pct"] > 0.5]
+    keys = list(rows[0][0]) if rows else []
+    out.append("Pooled over those rows (root mean square of the RMS errors): " + ", ".join(
+        ("the minimum" if k == "fitted" else f"removed to {float(k):.0%}")
+        + f" {math.sqrt(sum(sm[k][n]['rms_error_sigma'] ** 2 for sm, n in rows) / len(rows)):.2f}σ"
+        for k in keys) + ".")
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--truths", type=int, nargs="+", default=[11, 0], metavar="K")
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--caps", type=float, nargs="+", default=[0.1, 0.3])
     ap.add_argument("--json-out", default=str(ROOT / "benchmarks" / "bias_directions.json"))
+    ap.add_argument("--report", default=None, metavar="JSON", help="print a result's summary as markdown, and stop")
     a = ap.parse_args(argv)
+    if a.report:
+        print(report(json.loads(Path(a.report).read_text())))
+        return 0
     res: dict = {"command": "python benchmarks/bias_directions.py " + " ".join(argv or sys.argv[1:]),
                  "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores", "truths": {}}
     opts = E.design_options(E.parser().parse_args([]))

@@ -44,10 +44,10 @@ BATCH = 8            # repeats vmapped together (small loops run faster batched 
                      # the batches run side by side (identification.parallel)
 # the bias is removed along the directions the data determine to this relative σ (log units)
 # or better: up to there a Gauss–Newton step from the truth lands where the nonlinear fit does,
-# so the linearised δ_s describe the estimator. The directions just short of 2 % on a group
-# (a shaft's damping c2 against its motor's cm + c1) lie at 0.05–0.2 and carry the largest
-# bias; cutting at 0.1 left it in where such a direction fell above, moving the motor's damping
-# by 2σ between one recording and the next (benchmarks/bias_directions.py)
+# so the linearised δ_s describe the estimator. The directions of a shaft's damping c2 against
+# its motor's cm + c1 lie at 0.05–0.3 and carry the largest bias; cut at 0.1, it stayed in
+# wherever such a direction fell just above, the motor's damping then 2–4σ off
+# (benchmarks/bias_directions.py, docs/experiment_design.md)
 BIAS_DIRECTIONS_STD = 0.3
 
 
