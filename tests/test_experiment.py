@@ -442,6 +442,30 @@ def test_a_repeats_residuals_are_those_of_its_replay_on_its_own_encoders(tmp_pat
         assert np.sqrt(np.mean(replayed ** 2)) > 0.5          # the sensors' noise, not zero
 
 
+def test_the_repeats_bias_is_removed_along_the_directions_determined_to_the_cap():
+    """corrected() removes the repeats' bias along the fit's directions whose σ is within the
+    cap (a shaft's damping against its motor's, 0.05–0.2) and leaves it where the data see
+    next to nothing; σ is the repeats' spread, whatever the cap."""
+    from identification.repeats import BIAS_DIRECTIONS_STD, corrected
+    from identification.statistics import covariance
+
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    dir_std = np.array([0.01, 0.15, 2.0])                      # σ of each direction at σ̂ = 1
+    J = np.vstack([np.diag(1.0 / dir_std) @ Q.T, np.zeros((97, 3))])
+    r = rng.normal(size=100)
+    st = covariance(J, r)
+    st["sigma2"] = 1.0
+    bias = Q @ np.array([0.02, -0.3, 1.0])                     # along each direction
+    rep = {"bias": bias, "cov": np.diag([1e-4, 4e-4, 9e-4]), "n": 64}
+    z = np.array([0.1, 0.2, 0.3])
+    for cap, kept in ((0.1, [0.0, -0.3, 1.0]), (BIAS_DIRECTIONS_STD, [0.0, 0.0, 1.0])):
+        zc, std = corrected(z, st, rep, directions_std=cap)
+        np.testing.assert_allclose(Q.T @ (zc - z + bias), kept, atol=1e-12)   # what is left of it
+        np.testing.assert_allclose(std, np.sqrt(np.array([1e-4, 4e-4, 9e-4]) * (1 + 1 / 64)))
+    assert 0.15 <= BIAS_DIRECTIONS_STD < 2.0
+
+
 def test_a_drifting_reference_moves_each_period_along_by_its_drift():
     """The drift adds d·t to the reference and d to its speed, so each period starts d·period
     further along; :func:`quantization_drift` is one motor count over the experiment."""
