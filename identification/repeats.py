@@ -43,10 +43,10 @@ N_REPEATS = 64
 BATCH = 8            # repeats vmapped together (small loops run faster batched than one by one);
                      # the batches run side by side (identification.parallel)
 # the bias is removed along the directions the data determine to this relative σ (log units)
-# or better: up to there a Gauss–Newton step from the truth lands where the nonlinear fit does,
-# so the linearised δ_s describe the estimator. The directions of a shaft's damping c2 against
-# its motor's cm + c1 lie at 0.05–0.3 and carry the largest bias; cut at 0.1, it stayed in
-# wherever such a direction fell just above, the motor's damping then 2–4σ off
+# or better; beyond it the linearised δ_s say little. The directions of a shaft's damping c2
+# against its motor's cm + c1 lie at 0.05–0.3 and carry the largest bias: cut at 0.1, it stayed
+# in wherever such a direction fell just above (a motor's damping 4.5σ off), and over recordings
+# at two truths the estimates' RMS error was 1.24σ against 1.00σ cut at 0.3
 # (benchmarks/bias_directions.py, docs/experiment_design.md)
 BIAS_DIRECTIONS_STD = 0.3
 
