@@ -444,7 +444,7 @@ def test_a_repeats_residuals_are_those_of_its_replay_on_its_own_encoders(tmp_pat
 
 def test_the_repeats_bias_is_removed_along_the_directions_determined_to_the_cap():
     """corrected() removes the repeats' bias along the fit's directions whose σ is within the
-    cap (a shaft's damping against its motor's, 0.05–0.2) and leaves it where the data see
+    cap (a shaft's damping against its motor's, 0.05–0.3) and leaves it where the data see
     next to nothing; σ is the repeats' spread, whatever the cap."""
     from identification.repeats import BIAS_DIRECTIONS_STD, corrected
     from identification.statistics import covariance
